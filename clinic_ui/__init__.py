@@ -1,0 +1,1 @@
+"""clinic_ui: the viser clinician dashboard (issue 6; empty for now)."""

@@ -1,0 +1,1 @@
+"""server: the exotune command line today; the FastAPI backend arrives with issue 4."""

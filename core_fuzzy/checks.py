@@ -1,0 +1,344 @@
+"""Static rule-base checks (Wang, A Course in Fuzzy Systems and Control): completeness,
+consistency, continuity, and the mistakes a clinician editing a rule table can make.
+
+Every finding has a severity, a location (rule, variable, term) and a plain sentence.
+Errors mean the controller does something its author cannot have meant (a situation where
+no rule applies, two rules that contradict each other, a rule naming a term that does not
+exist, an output beyond its declared range); warnings point at things worth a second look.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numba as nb
+import numpy as np
+
+from core_fuzzy import kernels as K
+from core_fuzzy.engine import pack
+from core_fuzzy.findings import Finding, reference_findings
+from core_fuzzy.spec import ControllerSpec
+
+#: A point where the best rule fires below this is treated as covered by no rule at all.
+NO_FIRE_LEVEL = 1e-9
+#: Default weakest acceptable best firing degree (completeness with margin).
+DEFAULT_EPSILON = 0.05
+#: Budget of grid points for the completeness search.
+GRID_BUDGET = 40_000
+
+
+def check(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
+    """All findings for ``spec``, errors first."""
+    if not 0.0 < epsilon < 1.0:
+        raise ValueError(f"epsilon must lie in (0, 1), got {epsilon}")
+    found = reference_findings(spec)
+    if found:
+        # The remaining checks need every reference resolved.
+        return _sorted(found)
+    found += consistency(spec)
+    found += continuity(spec)
+    found += usage(spec)
+    found += term_order(spec)
+    found += output_range(spec)
+    found += reachability(spec)
+    found += completeness(spec, epsilon=epsilon)
+    return _sorted(found)
+
+
+def has_errors(findings: list[Finding]) -> bool:
+    return any(f.severity == "error" for f in findings)
+
+
+def _sorted(findings: list[Finding]) -> list[Finding]:
+    return sorted(findings, key=lambda f: (f.severity != "error", f.rule or 0))
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def _describe(spec: ControllerSpec, r: int) -> str:
+    rule = spec.rules[r]
+    return f"rule {r + 1} ({rule.text(spec.output.name)})"
+
+
+# --- consistency ---------------------------------------------------------------------------
+
+
+def consistency(spec: ControllerSpec) -> list[Finding]:
+    """Rules with the same IF part must conclude the same thing; flag overlaps too."""
+    out: list[Finding] = []
+    seen: dict[object, int] = {}
+    for r, rule in enumerate(spec.rules):
+        key = rule.antecedent_key()
+        if key in seen:
+            first = seen[key]
+            other = spec.rules[first]
+            if other.then != rule.then:
+                out.append(Finding(
+                    severity="error", check="consistency", rule=r + 1,
+                    message=f"rules {first + 1} and {r + 1} have the same IF part but "
+                            f"conclude {other.then!r} and {rule.then!r}; the controller "
+                            "would average two contradicting answers."))
+            else:
+                out.append(Finding(
+                    severity="warning", check="duplicate", rule=r + 1,
+                    message=f"rule {r + 1} repeats rule {first + 1}; the duplicate doubles "
+                            "that rule's influence."))
+        else:
+            seen[key] = r
+    # A general AND rule (fewer clauses) that contains a more specific one and concludes
+    # differently: both apply wherever the specific one does.
+    for (a, ra), (b, rb) in itertools.permutations(enumerate(spec.rules), 2):
+        if ra.connective != "and" or rb.connective != "and" or ra.then == rb.then:
+            continue
+        ka, kb = ra.antecedent_key()[1], rb.antecedent_key()[1]
+        if ka < kb:
+            names = ", ".join(sorted({c[0] for c in kb - ka}))
+            out.append(Finding(
+                severity="warning", check="overlap", rule=b + 1,
+                message=f"rule {a + 1} applies whenever rule {b + 1} does (it ignores "
+                        f"{names}) but concludes {ra.then!r} instead of {rb.then!r}; where "
+                        "both apply the output is a blend of the two."))
+    return out
+
+
+# --- continuity ----------------------------------------------------------------------------
+
+
+def _ordered_terms(spec: ControllerSpec) -> dict[str, list[str]]:
+    return {v.name: [t.name for t in sorted(v.terms, key=lambda t: t.mf.location)]
+            for v in spec.inputs}
+
+
+def continuity(spec: ControllerSpec) -> list[Finding]:
+    """Neighbouring rules (adjacent terms of one input, the rest equal) should conclude
+    equal or adjacent output terms (ordered by value)."""
+    consts = {t.name: t.consequent.value for t in spec.output.terms
+              if t.consequent.kind == "constant"}
+    if len(consts) != len(spec.output.terms):
+        return []  # first-order consequents have no order to compare
+    levels = sorted(set(consts.values()))
+    level_of = {name: levels.index(v) for name, v in consts.items()}
+    order = _ordered_terms(spec)
+    plain: dict[frozenset[tuple[str, str]], int] = {}
+    for r, rule in enumerate(spec.rules):
+        if rule.connective == "and" and not any(c.negated for c in rule.when):
+            plain.setdefault(frozenset((c.input, c.term) for c in rule.when), r)
+    out: list[Finding] = []
+    for key, r in plain.items():
+        clauses = dict(key)
+        if len(clauses) != len(key):
+            continue  # one input named twice
+        for var, term in clauses.items():
+            terms = order[var]
+            i = terms.index(term)
+            if i + 1 >= len(terms):
+                continue
+            neighbour = frozenset({*(key - {(var, term)}), (var, terms[i + 1])})
+            s = plain.get(neighbour)
+            if s is None:
+                continue
+            a, b = spec.rules[r].then, spec.rules[s].then
+            gap = abs(level_of[a] - level_of[b])
+            if gap > 1:
+                skipped = [n for n, v in sorted(consts.items(), key=lambda kv: kv[1])
+                           if min(consts[a], consts[b]) < v < max(consts[a], consts[b])]
+                out.append(Finding(
+                    severity="warning", check="continuity", rule=max(r, s) + 1, variable=var,
+                    message=f"rules {r + 1} and {s + 1} are neighbours ({var} is {term} vs "
+                            f"{terms[i + 1]}, the rest equal) but jump from {a!r} to {b!r}, "
+                            f"skipping {', '.join(repr(n) for n in skipped)}; the output "
+                            f"changes steeply as {var} moves between these terms."))
+    return out
+
+
+# --- usage, order, ranges ------------------------------------------------------------------
+
+
+def usage(spec: ControllerSpec) -> list[Finding]:
+    """Inputs, terms and output terms that no rule uses; rules that can never fire."""
+    out: list[Finding] = []
+    used = {(c.input, c.term) for rule in spec.rules for c in rule.when}
+    used_inputs = {c.input for rule in spec.rules for c in rule.when}
+    for var in spec.inputs:
+        if var.name not in used_inputs:
+            out.append(Finding(
+                severity="warning", check="unused-input", variable=var.name,
+                message=f"no rule looks at {var.name}, so it has no effect on the output."))
+            continue
+        for t in var.terms:
+            if (var.name, t.name) not in used:
+                out.append(Finding(
+                    severity="warning", check="unused-term", variable=var.name, term=t.name,
+                    message=f"no rule uses {var.name} is {t.name!r}; that situation is only "
+                            "covered by rules about neighbouring terms."))
+    concluded = {rule.then for rule in spec.rules}
+    for t in spec.output.terms:
+        if t.name not in concluded:
+            out.append(Finding(
+                severity="warning", check="unused-term", variable=spec.output.name,
+                term=t.name,
+                message=f"no rule concludes {spec.output.name} is {t.name!r}."))
+    for r, rule in enumerate(spec.rules):
+        if rule.weight == 0.0:
+            out.append(Finding(
+                severity="warning", check="zero-weight", rule=r + 1,
+                message=f"rule {r + 1} has weight 0 and never contributes."))
+    return out
+
+
+def term_order(spec: ControllerSpec) -> list[Finding]:
+    """Terms listed in a different order than they lie along their input."""
+    out: list[Finding] = []
+    for var in spec.inputs:
+        declared = [t.name for t in var.terms]
+        ordered = [t.name for t in sorted(var.terms, key=lambda t: t.mf.location)]
+        if declared != ordered:
+            out.append(Finding(
+                severity="warning", check="term-order", variable=var.name,
+                message=f"the terms of {var.name} are listed as {', '.join(declared)} but lie "
+                        f"along the axis as {', '.join(ordered)}; tables and the continuity "
+                        "check use the axis order."))
+        locs = sorted(t.mf.location for t in var.terms)
+        for a, b in itertools.pairwise(locs):
+            if a == b:
+                out.append(Finding(
+                    severity="warning", check="term-order", variable=var.name,
+                    message=f"two terms of {var.name} peak at the same value {_fmt(a)}; "
+                            "they cannot be told apart by position."))
+                break
+    return out
+
+
+def output_range(spec: ControllerSpec) -> list[Finding]:
+    """Consequents that can leave the output's declared range."""
+    lo, hi = spec.output.range
+    out: list[Finding] = []
+    for t in spec.output.terms:
+        c = t.consequent
+        if c.kind == "constant":
+            if not lo <= c.value <= hi:
+                out.append(Finding(
+                    severity="error", check="output-range", variable=spec.output.name,
+                    term=t.name,
+                    message=f"{spec.output.name} is {t.name!r} means {_fmt(c.value)}, outside "
+                            f"the output range [{_fmt(lo)}, {_fmt(hi)}]."))
+        else:
+            z_lo = z_hi = c.constant
+            for coef, var in zip(c.coefficients, spec.inputs, strict=False):
+                a, b = coef * var.range[0], coef * var.range[1]
+                z_lo += min(a, b)
+                z_hi += max(a, b)
+            if z_lo < lo or z_hi > hi:
+                out.append(Finding(
+                    severity="warning", check="output-range", variable=spec.output.name,
+                    term=t.name,
+                    message=f"{spec.output.name} is {t.name!r} spans [{_fmt(z_lo)}, "
+                            f"{_fmt(z_hi)}] over the input ranges, beyond the output range "
+                            f"[{_fmt(lo)}, {_fmt(hi)}]."))
+    if spec.defuzzifier == "weighted_sum":
+        out.append(Finding(
+            severity="warning", check="output-range", variable=spec.output.name,
+            message="with a weighted sum the output is not bounded by the consequents; "
+                    "several rules firing together can exceed the output range."))
+    return out
+
+
+def _axis_samples(var_range: tuple[float, float], n: int) -> np.ndarray:
+    return np.linspace(var_range[0], var_range[1], n)
+
+
+def reachability(spec: ControllerSpec) -> list[Finding]:
+    """Terms that are (almost) zero everywhere inside their input's range."""
+    out: list[Finding] = []
+    for var in spec.inputs:
+        xs = np.unique(np.concatenate([
+            _axis_samples(var.range, 2001),
+            np.clip([t.mf.location for t in var.terms], *var.range)]))
+        for t in var.terms:
+            peak = float(np.max(t.mf(xs)))
+            if peak < NO_FIRE_LEVEL:
+                out.append(Finding(
+                    severity="warning", check="unreachable-term", variable=var.name,
+                    term=t.name,
+                    message=f"{var.name} is {t.name!r} is never true inside the range "
+                            f"[{_fmt(var.range[0])}, {_fmt(var.range[1])}]; rules using it "
+                            "never fire."))
+    return out
+
+
+# --- completeness --------------------------------------------------------------------------
+
+
+@nb.njit(cache=True)
+def _best_activation(I: np.ndarray, F: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """The largest rule activation at each point (column) of X, via the traced kernel."""
+    nin = X.shape[0]
+    n_terms = I[K.H_NTERM]
+    n_rules = I[K.H_NRULE]
+    best = np.empty(X.shape[1])
+    x = np.empty(nin)
+    xc = np.empty(nin)
+    mu = np.empty(n_terms)
+    act = np.empty(n_rules)
+    z = np.empty(n_rules)
+    for p in range(X.shape[1]):
+        for i in range(nin):
+            x[i] = X[i, p]
+        K.trace_point(I, F, x, xc, mu, act, z)
+        best[p] = act.max()
+    return best
+
+
+def _axis_candidates(spec: ControllerSpec, n: int) -> list[np.ndarray]:
+    axes = []
+    for var in spec.inputs:
+        lo, hi = var.range
+        locs = sorted(min(max(t.mf.location, lo), hi) for t in var.terms)
+        mids = [0.5 * (a + b) for a, b in itertools.pairwise(locs)]
+        axes.append(np.unique(np.concatenate([_axis_samples(var.range, n), locs, mids])))
+    return axes
+
+
+def completeness(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
+    """Search the input domain for the point where the best rule fires least."""
+    ints, floats = pack(spec)
+    n_in = len(spec.inputs)
+    per_axis = max(3, int(GRID_BUDGET ** (1.0 / n_in)))
+    axes = _axis_candidates(spec, per_axis)
+    while math.prod(len(a) for a in axes) > 4 * GRID_BUDGET and per_axis > 3:
+        per_axis = max(3, per_axis // 2)
+        axes = _axis_candidates(spec, per_axis)
+    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(n_in, -1)
+    best = _best_activation(ints, floats, np.ascontiguousarray(grid))
+    k = int(np.argmin(best))
+    point = grid[:, k].copy()
+    worst = float(best[k])
+    # Refine around the worst grid point: shrinking local grids, a few rounds.
+    step = np.array([(v.range[1] - v.range[0]) / max(per_axis - 1, 1) for v in spec.inputs])
+    local_n = 9 if n_in <= 3 else 5
+    for _ in range(6):
+        local = [np.clip(np.linspace(point[i] - step[i], point[i] + step[i], local_n),
+                         *spec.inputs[i].range) for i in range(n_in)]
+        g = np.array(np.meshgrid(*local, indexing="ij")).reshape(n_in, -1)
+        b = _best_activation(ints, floats, np.ascontiguousarray(g))
+        j = int(np.argmin(b))
+        if b[j] < worst:
+            worst = float(b[j])
+            point = g[:, j].copy()
+        step = step / 4.0
+    where = ", ".join(f"{v.name}={_fmt(x)}" for v, x in zip(spec.inputs, point, strict=True))
+    if worst < NO_FIRE_LEVEL:
+        return [Finding(
+            severity="error", check="completeness",
+            message=f"no rule applies at {where} (best firing degree {worst:.3g}); there the "
+                    f"controller can only output its fallback value "
+                    f"{_fmt(spec.fallback_value())}. Add a rule or widen a term.")]
+    if worst < epsilon:
+        return [Finding(
+            severity="warning", check="completeness",
+            message=f"at {where} the best rule fires only at {worst:.3g} (below {epsilon:g}); "
+                    "the output there rests on weak evidence and reacts strongly to noise.")]
+    return []

@@ -1,0 +1,27 @@
+"""The ``exotune`` command: the composition root that gathers every package's commands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from core_fuzzy import cli as fuzzy_cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="exotune",
+        description="Fuzzy gain tuning for myoelectric elbow orthoses (MyoPro 2).")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    fuzzy_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return fuzzy_cli.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
