@@ -4,8 +4,8 @@ Each period (DESIGN.md, "The tuner"): the dominant muscle d is the one whose eff
 crossed its threshold (latched: the direction the device moves or last moved), o the other;
 ``ΔE = E_d − E_o``; ``G_d += f_Ed(I_h, G_d)`` and ``G_o += f_Eo(I_h, ΔE)``, both computed from
 the gains before the step, each change limited to ``max_change`` when set, each gain clamped
-to the device range [0.2, 20]. A step with a non-finite input leaves the gains unchanged and
-says so in its result.
+to the tuner's band (default: the device range [0.2, 20]). A step with a non-finite input
+leaves the gains unchanged and says so in its result.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from core_fuzzy.engine import Controller, compile_spec
 from core_fuzzy.presets import f_Ed, f_Eo
@@ -38,6 +38,20 @@ class TunerSettings(BaseModel):
     period_s: Annotated[float, Strict(), Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 0.1
     max_change: Annotated[float, Strict(), Field(gt=0.0, le=GAIN_MAX - GAIN_MIN,
                                                  allow_inf_nan=False)] | None = None
+    # The band the tuner may move a gain in, inside the device range. With the paper's
+    # Table II the opposing gain falls at every rest (still + co-contraction -> decrease);
+    # a floor above 0.2 keeps the antagonist able to reach its threshold afterwards.
+    gain_floor: Annotated[float, Strict(), Field(ge=GAIN_MIN, le=GAIN_MAX,
+                                                 allow_inf_nan=False)] = GAIN_MIN
+    gain_ceiling: Annotated[float, Strict(), Field(ge=GAIN_MIN, le=GAIN_MAX,
+                                                   allow_inf_nan=False)] = GAIN_MAX
+
+    @model_validator(mode="after")
+    def _band(self) -> TunerSettings:
+        if self.gain_floor >= self.gain_ceiling:
+            raise ValueError(f"gain_floor ({self.gain_floor}) must be below gain_ceiling "
+                             f"({self.gain_ceiling})")
+        return self
 
 
 @dataclass(frozen=True)
@@ -97,6 +111,15 @@ class GainTuner:
         m = self.settings.max_change
         return change if m is None else min(max(change, -m), m)
 
+    def _tuned(self, gain: float, change: float) -> float:
+        """gain + change, kept in the tuner's band; a gain already outside the band (set by
+        hand) is only ever moved toward it."""
+        lo, hi = self.settings.gain_floor, self.settings.gain_ceiling
+        new = gain + self._limit(change)
+        new = max(new, min(lo, max(gain, new)))
+        new = min(new, max(hi, min(gain, new)))
+        return clamp_gain(new)
+
     def step(self, i_h: float, effort_bicep: float, effort_tricep: float,
              active: Muscle | None = None) -> TunerStep:
         """One tuning period.
@@ -129,8 +152,8 @@ class GainTuner:
             return TunerStep(*self.gains, dominant=d, delta_e=delta_e, change_dominant=0.0,
                              change_opposing=0.0, applied=False)
         g_d, g_o = self._gains[d], self._gains[o]
-        new_d = clamp_gain(g_d + self._limit(self.f_ed.evaluate(float(i_h), g_d)))
-        new_o = clamp_gain(g_o + self._limit(self.f_eo.evaluate(float(i_h), delta_e)))
+        new_d = self._tuned(g_d, self.f_ed.evaluate(float(i_h), g_d))
+        new_o = self._tuned(g_o, self.f_eo.evaluate(float(i_h), delta_e))
         self._gains[d], self._gains[o] = new_d, new_o
         return TunerStep(*self.gains, dominant=d, delta_e=delta_e, change_dominant=new_d - g_d,
                          change_opposing=new_o - g_o, applied=True)

@@ -151,3 +151,42 @@ def test_gains_never_leave_the_device_range(f_ed, f_eo, steps, start, max_change
         elif max_change is not None:
             assert abs(tuner.gains[0] - before[0]) <= max_change + 1e-12
             assert abs(tuner.gains[1] - before[1]) <= max_change + 1e-12
+
+
+def test_gain_floor_keeps_the_opposing_gain_usable_after_rest(f_ed, f_eo) -> None:
+    # Table II lowers the opposing gain at every rest; without a floor it reaches 0.2.
+    plain = GainTuner(f_ed, f_eo)
+    floored = GainTuner(f_ed, f_eo, TunerSettings(gain_floor=5.0))
+    for _ in range(50):
+        plain.step(0.0, 3.0, 3.0, active="bicep")
+        floored.step(0.0, 3.0, 3.0, active="bicep")
+    assert plain.gains[1] == GAIN_MIN
+    assert floored.gains[1] == 5.0 and floored.gains[0] >= 5.0
+
+
+def test_hand_set_gain_outside_band_only_moves_toward_it(f_ed, f_eo) -> None:
+    tuner = GainTuner(f_ed, f_eo, TunerSettings(gain_floor=5.0, gain_ceiling=15.0),
+                      gain_bicep=2.0, gain_tricep=19.0)
+    tuner.step(0.0, 3.0, 3.0, active="bicep")  # still: f_Ed says no change/decrease
+    assert tuner.gains[0] >= 2.0
+    tuner.step(1.0, 60.0, 3.0, active="tricep")  # tricep dominant, wants to increase
+    assert tuner.gains[1] <= 19.0
+
+
+def test_band_must_be_ordered() -> None:
+    with pytest.raises(ValidationError, match="gain_floor"):
+        TunerSettings(gain_floor=10.0, gain_ceiling=5.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(steps=st.lists(st.tuples(st.floats(0, 1), st.floats(0, 100), st.floats(0, 100),
+                                st.sampled_from([None, "bicep", "tricep"])),
+                      min_size=1, max_size=40),
+       floor=st.floats(0.2, 9.0), width=st.floats(0.5, 10.0))
+def test_tuned_gains_stay_in_the_band(f_ed, f_eo, steps, floor, width) -> None:
+    band = TunerSettings(gain_floor=floor, gain_ceiling=min(floor + width, 20.0))
+    tuner = GainTuner(f_ed, f_eo, band, gain_bicep=floor, gain_tricep=band.gain_ceiling)
+    for step in steps:
+        tuner.step(*step)
+        for g in tuner.gains:
+            assert band.gain_floor - 1e-12 <= g <= band.gain_ceiling + 1e-12
