@@ -6,10 +6,12 @@ path and ``trace`` the explaining path; all three run the same kernel equations.
 
 from __future__ import annotations
 
+import math
 import numbers
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -17,6 +19,8 @@ from core_fuzzy import kernels as K
 from core_fuzzy.errors import NonFiniteInputError, NumericalError, SpecError
 from core_fuzzy.findings import reference_findings
 from core_fuzzy.spec import ControllerSpec
+
+_MISSING: Any = object()
 
 # Numba's default threading layer must not run two parallel kernels at once.
 _BATCH_LOCK = threading.Lock()
@@ -188,48 +192,62 @@ class Controller:
         n = len(self.input_names)
         ints, floats = self.I, self.F
         slow = self._slow
-        bad_type = self._bad_type
+        arity = self._arity_error
+        missing = _MISSING
+        # y - y == 0 is False for NaN and +-inf alike: one comparison guards the fast path.
         if n == 1:
             k1 = K.eval_point1
 
-            def evaluate(a: float) -> float:
+            def evaluate(a: float = missing, *extra: float) -> float:  # type: ignore[assignment]
+                if extra or a is missing:
+                    raise arity((a, *extra))
                 try:
                     y = k1(ints, floats, a)
                 except TypeError:
-                    raise bad_type((a,)) from None
-                return y if y == y else slow((a,))
+                    return slow((a,))
+                return y if y - y == 0.0 else slow((a,))
         elif n == 2:
             k2 = K.eval_point2
 
-            def evaluate(a: float, b: float) -> float:  # type: ignore[misc]
+            def evaluate(a: float = missing, b: float = missing,  # type: ignore[assignment,misc]
+                         *extra: float) -> float:
+                if extra or b is missing:
+                    raise arity((a, b, *extra))
                 try:
                     y = k2(ints, floats, a, b)
                 except TypeError:
-                    raise bad_type((a, b)) from None
-                return y if y == y else slow((a, b))
+                    return slow((a, b))
+                return y if y - y == 0.0 else slow((a, b))
         elif n == 3:
             k3 = K.eval_point3
 
-            def evaluate(a: float, b: float, c: float) -> float:  # type: ignore[misc]
+            def evaluate(a: float = missing, b: float = missing,  # type: ignore[assignment,misc]
+                         c: float = missing, *extra: float) -> float:
+                if extra or c is missing:
+                    raise arity((a, b, c, *extra))
                 try:
                     y = k3(ints, floats, a, b, c)
                 except TypeError:
-                    raise bad_type((a, b, c)) from None
-                return y if y == y else slow((a, b, c))
+                    return slow((a, b, c))
+                return y if y - y == 0.0 else slow((a, b, c))
         else:
             kn = K.eval_point_n
 
             def evaluate(*inputs: float) -> float:  # type: ignore[misc]
                 if len(inputs) != n:
-                    raise TypeError(f"controller {self.name!r} takes {n} inputs "
-                                    f"({', '.join(self.input_names)}), got {len(inputs)}")
-                x = self._as_point(inputs)
-                y = kn(ints, floats, x)
-                return y if y == y else slow(inputs)
+                    raise arity(inputs)
+                y = kn(ints, floats, self._as_point(inputs))
+                return y if y - y == 0.0 else slow(inputs)
 
         evaluate.__doc__ = (f"Output {self.output_name} of {self.name} for inputs "
                             f"{', '.join(self.input_names)}.")
         return evaluate
+
+    def _arity_error(self, given: tuple[object, ...]) -> TypeError:
+        count = sum(v is not _MISSING for v in given)
+        n = len(self.input_names)
+        return TypeError(f"controller {self.name!r} takes {n} inputs "
+                         f"({', '.join(self.input_names)}), got {count}")
 
     def _bad_type(self, inputs: tuple[object, ...]) -> TypeError:
         for name, v in zip(self.input_names, inputs, strict=True):
@@ -241,7 +259,13 @@ class Controller:
     def _as_point(self, inputs: tuple[object, ...]) -> np.ndarray:
         if not all(isinstance(v, numbers.Real) for v in inputs):
             raise self._bad_type(inputs)
-        return np.array(inputs, dtype=np.float64)
+        x = np.empty(len(inputs), dtype=np.float64)
+        for i, (name, v) in enumerate(zip(self.input_names, inputs, strict=True)):
+            try:
+                x[i] = float(v)  # type: ignore[arg-type]
+            except OverflowError:
+                raise NonFiniteInputError(self.name, name, math.inf) from None
+        return x
 
     def _raise_nonfinite(self, x: np.ndarray) -> None:
         for name, v in zip(self.input_names, x, strict=True):
@@ -273,8 +297,13 @@ class Controller:
         if len(arrays) != n:
             raise TypeError(f"controller {self.name!r} takes {n} input arrays "
                             f"({', '.join(self.input_names)}), got {len(arrays)}")
+        raw = [np.asarray(a) for a in arrays]
+        for name, a in zip(self.input_names, raw, strict=True):
+            if a.dtype.kind not in "biuf":
+                raise TypeError(f"controller {self.name!r}: input {name!r} must be numeric, "
+                                f"got an array of {a.dtype}")
         try:
-            cols = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+            cols = np.broadcast_arrays(*(a.astype(np.float64, copy=False) for a in raw))
         except (ValueError, TypeError) as exc:
             raise TypeError(f"controller {self.name!r}: input arrays must be numeric and "
                             f"broadcastable: {exc}") from None
@@ -294,8 +323,8 @@ class Controller:
                 where = np.unravel_index(p, shape) if shape else ()
                 for name, v in zip(self.input_names, X[:, p], strict=True):
                     if not np.isfinite(v):
-                        raise NonFiniteInputError(
-                            self.name, f"{name}[{', '.join(map(str, where))}]", float(v))
+                        label = f"{name}[{', '.join(map(str, where))}]" if shape else name
+                        raise NonFiniteInputError(self.name, label, float(v))
             n_nofire = int(np.count_nonzero(status == K.STATUS_NO_FIRE))
             self._report(n_nofire, None)
         if not np.all(np.isfinite(out)):
@@ -320,6 +349,9 @@ class Controller:
         if status == K.STATUS_NONFINITE:
             self._raise_nonfinite(x)
         fired = status == K.STATUS_OK
+        if fired and not np.isfinite(y):
+            raise NumericalError(f"controller {self.name!r}: output is {y} at inputs "
+                                 f"{dict(zip(self.input_names, x.tolist(), strict=True))}")
         if not fired:
             self._report(1, tuple(float(v) for v in x))
         total = float(act.sum())

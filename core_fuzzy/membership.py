@@ -9,13 +9,23 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, model_validator
 
 from core_fuzzy import kernels
 
 #: A finite float that refuses booleans and strings (no silent coercion of ``false`` to 0.0).
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Positive = Annotated[float, Strict(), Field(allow_inf_nan=False, gt=0.0)]
+
+
+def _not_underflowing(v: float) -> float:
+    if v < 1e-150:
+        raise ValueError(f"{v!r} is too small: spreads below 1e-150 underflow when squared")
+    return v
+
+
+#: Spreads are squared or divided by: below 1e-150 that underflows to zero.
+Spread = Annotated[Positive, AfterValidator(_not_underflowing)]
 
 MAX_POINTS = kernels.MAX_POINTS
 
@@ -50,7 +60,7 @@ class Gaussian(_MF):
 
     kind: Literal["gaussian"] = "gaussian"
     center: Finite
-    sigma: Positive
+    sigma: Spread
 
     def params(self) -> list[float]:
         return [self.center, self.sigma]
@@ -113,7 +123,7 @@ class Bell(_MF):
 
     kind: Literal["bell"] = "bell"
     center: Finite
-    width: Positive
+    width: Spread
     slope: Positive
 
     def params(self) -> list[float]:
@@ -145,9 +155,9 @@ class Gaussian2(_MF):
 
     kind: Literal["gaussian2"] = "gaussian2"
     left_center: Finite
-    left_sigma: Positive
+    left_sigma: Spread
     right_center: Finite
-    right_sigma: Positive
+    right_sigma: Spread
 
     def params(self) -> list[float]:
         return [self.left_center, self.left_sigma, self.right_center, self.right_sigma]

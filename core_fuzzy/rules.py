@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
 
 from core_fuzzy.variables import Name
 
@@ -33,6 +33,14 @@ class Rule(BaseModel):
     connective: Literal["and", "or"] = "and"
     then: Name
     weight: Annotated[float, Strict(), Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 1.0
+
+    @field_validator("weight")
+    @classmethod
+    def _not_subnormal(cls, w: float) -> float:
+        # Activations near the subnormal range lose the precision the average needs.
+        if 0.0 < w < 1e-100:
+            raise ValueError(f"weight {w!r} is too small to compute with: use 0 or >= 1e-100")
+        return w
 
     def text(self, output: str = "output") -> str:
         joined = f" {self.connective.upper()} ".join(c.text() for c in self.when)

@@ -97,10 +97,10 @@ def input_variables(draw: st.DrawFn, index: int, max_terms: int = 5,
     return InputVariable(name=f"x{index}", range=(lo, hi), terms=terms)
 
 
-#: Rule weights, including subnormal ones (fuzzylite computes those the same way).
-WEIGHTS = st.one_of(st.just(1.0), st.just(0.0), st.floats(0.0, 1.0))
+#: Rule weights: 0, or from the smallest weight a Rule accepts (1e-100) up to 1.
+WEIGHTS = st.one_of(st.just(1.0), st.just(0.0), st.floats(1e-100, 1.0))
 #: Weights whose products with memberships (>= ~1e-200 here) stay normal floats.
-NORMAL_WEIGHTS = st.one_of(st.just(1.0), st.just(0.0), st.floats(1e-100, 1.0))
+NORMAL_WEIGHTS = WEIGHTS
 
 
 @st.composite

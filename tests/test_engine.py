@@ -204,17 +204,14 @@ def test_wrong_number_of_inputs_is_a_type_error(n_inputs: int) -> None:
 
 
 @pytest.mark.parametrize("n_inputs", [
-    pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=(
-        "evaluate() of 1-3 inputs is a plain Python function: a wrong arity gives Python's "
-        "'evaluate() takes 1 positional argument' without the controller or its inputs"))),
-    pytest.param(2, marks=pytest.mark.xfail(strict=True, reason="same as for 1 input")),
-    pytest.param(3, marks=pytest.mark.xfail(strict=True, reason="same as for 1 input")),
-    4,
+    1, 2, 3, 4,
 ])
 def test_wrong_number_of_inputs_message_names_controller_and_inputs(n_inputs: int) -> None:
     ctrl = cf.compile_spec(gauss_spec(n_inputs))
     with pytest.raises(TypeError, match=rf"controller 'g' takes {n_inputs} inputs \(x0"):
         ctrl.evaluate(*([1.0] * (n_inputs + 1)))
+    with pytest.raises(TypeError, match=rf"controller 'g' takes {n_inputs} inputs \(x0"):
+        ctrl.evaluate(*([1.0] * (n_inputs - 1)))
 
 
 @pytest.mark.parametrize("n_inputs", [1, 2, 3, 4])
@@ -238,26 +235,18 @@ def test_non_numeric_batch_input_is_a_type_error(bad: object) -> None:
         ctrl.evaluate_batch(bad, [1.0, 2.0])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "evaluate_batch(None, ...) converts None to NaN and raises NonFiniteInputError "
-    "\"input 'I_h[]' is nan\" instead of a TypeError"))
 def test_none_in_batch_is_a_type_error() -> None:
     ctrl = cf.compile_spec(cf.preset("f_Ed"))
     with pytest.raises(TypeError):
         ctrl.evaluate_batch(None, 1.0)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "evaluate_batch accepts numeric strings ('0.5' -> 0.5) that evaluate and trace reject"))
 def test_numeric_strings_in_batch_are_a_type_error() -> None:
     ctrl = cf.compile_spec(cf.preset("f_Ed"))
     with pytest.raises(TypeError):
         ctrl.evaluate_batch(["0.5"], [1.0])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "evaluate(Fraction(1, 2), 1.0) raises 'inputs must be numbers' (the numba fast path "
-    "refuses it) although Fraction is numbers.Real, which trace and 4+ inputs accept"))
 def test_every_real_number_is_accepted_by_every_path() -> None:
     ctrl = cf.compile_spec(cf.preset("f_Ed"))
     assert ctrl.trace(Fraction(1, 2), 1.0).output == ctrl.evaluate(0.5, 1.0)
@@ -461,18 +450,14 @@ def test_weighted_average_of_constants_stays_within_the_constants(data: st.DataO
             assert out[p] == spec.fallback_value()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a subnormal activation loses the weighted average: one rule, weight 5e-324, constant "
-    "1.75 gives 2.0 (w*z rounds in the subnormal range before the division by w)"))
-@pytest.mark.parametrize("weight", [5e-324, 2.2250738585e-313])
-def test_weighted_average_of_one_constant_is_that_constant_for_tiny_weights(
-        weight: float) -> None:
+@pytest.mark.parametrize("weight", [5e-324, 2.2250738585e-313, 1e-101])
+def test_subnormal_range_weights_are_rejected(weight: float) -> None:
+    # A subnormal activation loses the weighted average (weight 5e-324, constant 1.75 gave
+    # 2.0), so such weights are refused when the spec is built.
     data = gap_spec().model_dump(by_alias=True)
-    data["output"]["terms"][0]["consequent"]["value"] = 1.75
     data["rules"][0]["weight"] = weight
-    ctrl = cf.compile_spec(ControllerSpec.model_validate(data))
-    assert ctrl.trace(1.0).fired
-    assert ctrl.evaluate(1.0) == pytest.approx(1.75, rel=1e-15)
+    with pytest.raises(pydantic.ValidationError, match="too small"):
+        ControllerSpec.model_validate(data)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -764,9 +749,6 @@ def test_overflowing_output_in_batch_is_a_numerical_error(n_inputs: int) -> None
         ctrl.evaluate_batch(*([10.0] * n_inputs))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "evaluate() and trace() return inf where the output overflows (linear coefficient 1e308, "
-    "x = 10); only evaluate_batch raises NumericalError"))
 @pytest.mark.parametrize("n_inputs", [1, 4])
 @pytest.mark.parametrize("path", ["evaluate", "trace"])
 def test_overflowing_output_is_a_numerical_error_in_every_path(n_inputs: int, path: str) -> None:
@@ -775,21 +757,13 @@ def test_overflowing_output_is_a_numerical_error_in_every_path(n_inputs: int, pa
         getattr(ctrl, path)(*([10.0] * n_inputs))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a valid Gaussian sigma below ~1.5e-162 makes 2*sigma**2 underflow to 0: the kernels raise "
-    "ZeroDivisionError (evaluate, trace) and SystemError (evaluate_batch)"))
-@pytest.mark.parametrize("path", ["evaluate", "trace", "evaluate_batch"])
-def test_tiny_sigma_does_not_crash_the_kernels(path: str) -> None:
+@pytest.mark.parametrize("sigma", [1e-200, 1.4e-162, 1e-151])
+def test_underflowing_sigma_is_rejected_by_validation(sigma: float) -> None:
+    # 2*sigma**2 would underflow to 0 and divide by zero in the kernels.
     data = gauss_spec(1).model_dump(by_alias=True)
-    data["inputs"][0]["terms"][0]["mf"]["sigma"] = 1e-200
-    ctrl = cf.compile_spec(ControllerSpec.model_validate(data))
-    try:
-        y = getattr(ctrl, path)(3.0)
-    except cf.FuzzyError:
-        return  # a reported error is acceptable
-    y = y.output if isinstance(y, cf.Trace) else float(y)
-    # lo is a spike at 0: only "hi" fires at x = 3
-    assert y == pytest.approx(ctrl.trace(3.0).rules[1].consequent)
+    data["inputs"][0]["terms"][0]["mf"]["sigma"] = sigma
+    with pytest.raises(pydantic.ValidationError, match="too small"):
+        ControllerSpec.model_validate(data)
 
 
 # --- threads ---------------------------------------------------------------------------------

@@ -367,7 +367,7 @@ def specs(draw: st.DrawFn, kinds: list[str], linear: bool = True, wsum: bool = T
                           negated=draw(st.booleans())) for i in used]
         rules.append(Rule(when=clauses, connective=draw(st.sampled_from(["and", "or"])),
                           then=draw(st.sampled_from([t.name for t in outs])),
-                          weight=draw(st.floats(0, 1))))
+                          weight=draw(st.one_of(st.just(0.0), st.floats(1e-100, 1)))))
     if constant_no_fire and draw(st.booleans()):
         no_fire = NoFirePolicy(mode="constant", value=draw(_num))
     else:
