@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from core_fuzzy import cli as fuzzy_cli
+from sim_device import cli as sim_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,6 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fuzzy gain tuning for myoelectric elbow orthoses (MyoPro 2).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fuzzy_cli.register(sub)
+    sim_cli.register(sub)
     return parser
 
 
