@@ -53,6 +53,29 @@ def _unit_band_noise_sos(band_lo: float, band_hi: float) -> tuple[np.ndarray, fl
     return sos, 1.0 / math.sqrt(power)
 
 
+#: Numeric telemetry fields of DESIGN.md's frame, taken from the model's channels.
+FRAME_NUMERIC = ("t", "theta_deg", "theta_target_deg", "omega_dps", "emg_raw_b", "emg_raw_t",
+                 "env_b", "env_t", "effort_b", "effort_t", "delta_e", "i_h", "gain_b",
+                 "gain_t", "threshold_b", "threshold_t", "pressure_b_v", "pressure_t_v")
+_FRAME_COLS = [M.CHANNELS.index(name) for name in FRAME_NUMERIC]
+
+
+def telemetry_frame(row: np.ndarray, mode: str, movement_type: str,
+                    faults: tuple[str, ...] = ()) -> dict[str, object]:
+    """DESIGN.md's telemetry frame for one model row."""
+    frame: dict[str, object] = {name: float(row[c]) for name, c in
+                                zip(FRAME_NUMERIC, _FRAME_COLS, strict=True)}
+    dom = row[M.C_DOM]
+    frame["dominant"] = "bicep" if dom > 0 else "tricep" if dom < 0 else None
+    moving = row[M.C_MOV]
+    frame["mode"] = mode
+    frame["movement_type"] = movement_type
+    frame["status"] = ("fault" if faults else "standby" if mode == "standby" else
+                       "flexing" if moving > 0 else "extending" if moving < 0 else "holding")
+    frame["faults"] = list(faults)
+    return frame
+
+
 class SimulatedDevice:
     """The model of ``model.py`` behind a device-like interface."""
 
@@ -127,6 +150,16 @@ class SimulatedDevice:
     @property
     def mode(self) -> str:
         return M.MODES[int(self._s["mode"][0])]
+
+    @property
+    def movement_type(self) -> str:
+        return M.MOVEMENTS[int(self._s["movement"][0])]
+
+    def frames(self, rows: np.ndarray, every: int = 1) -> list[dict[str, object]]:
+        """Telemetry frames for every ``every``-th row (e.g. 20 for 50 Hz)."""
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        return [telemetry_frame(r, self.mode, self.movement_type) for r in rows[::every]]
 
     @property
     def latched(self) -> Muscle | None:

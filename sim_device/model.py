@@ -282,5 +282,5 @@ def advance(params: np.ndarray, state: np.ndarray, plan: np.ndarray, noise: np.n
         row[C_ACT_T] = s.act_t
         row[C_INTENT] = plan[j, P_INTENT]
         row[C_WCMD] = w_cmd_dps
-        s.t = t + dt
         s.k = k + 1
+        s.t = (k + 1) * dt  # from the step count: no drift over hours

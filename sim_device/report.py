@@ -90,18 +90,18 @@ def write_figure(out: Path, trials: list[Trial]) -> Path:
     for i, scenario in enumerate(SCENARIOS):
         for j, task_name in enumerate(TASKS):
             ax = axes[i, j]
-            fz, mn = by[(task_name, scenario, True)], by[(task_name, scenario, False)]
-            t = fz.telemetry[:, M.C_T] - fz.telemetry[0, M.C_T]
+            # 200 Hz is plenty for the eye and keeps the PNG small.
+            fz = by[(task_name, scenario, True)].telemetry[::5]
+            mn = by[(task_name, scenario, False)].telemetry[::5]
+            t = fz[:, M.C_T] - fz[0, M.C_T]
             for muscle, style in (("bicep", "-"), ("tricep", ":")):
                 col = PAD_COLUMN[muscle]
-                ax.plot(t, mn.telemetry[:, col], style, color="tab:red", lw=0.8,
-                        label=f"manual {muscle}")
-                ax.plot(t, fz.telemetry[:, col], style, color="tab:blue", lw=0.8,
-                        label=f"fuzzy {muscle}")
+                ax.plot(t, mn[:, col], style, color="tab:red", lw=0.8, label=f"manual {muscle}")
+                ax.plot(t, fz[:, col], style, color="tab:blue", lw=0.8, label=f"fuzzy {muscle}")
             for b in rep_boundaries(TASKS[task_name]):
                 ax.axvline(b, ls="--", color="0.6", lw=0.6)
             ax2 = ax.twinx()
-            ax2.plot(t, fz.telemetry[:, M.C_THETA], color="0.3", lw=0.6, alpha=0.6)
+            ax2.plot(t, fz[:, M.C_THETA], color="0.3", lw=0.6, alpha=0.6)
             ax2.set_ylim(-5, 135)
             if j == 2:
                 ax2.set_ylabel("joint angle [°]")
@@ -116,7 +116,7 @@ def write_figure(out: Path, trials: list[Trial]) -> Path:
     fig.suptitle("Pressure pads with the fuzzy tuner (blue) and manual gains (red)")
     fig.tight_layout()
     path = out / "fig4.png"
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
 
