@@ -1,1 +1,1 @@
-"""server: the exotune command line today; the FastAPI backend arrives with issue 4."""
+"""server: the FastAPI backend (auth, patients, profiles, audit) and the exotune command."""

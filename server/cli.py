@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from core_fuzzy import cli as fuzzy_cli
+from server import commands as server_cli
 from sim_device import cli as sim_cli
 
 
@@ -17,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fuzzy_cli.register(sub)
     sim_cli.register(sub)
+    server_cli.register(sub)
     return parser
 
 

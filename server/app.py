@@ -1,0 +1,98 @@
+"""The FastAPI application: routers, health, error shapes, request limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from sqlalchemy import text
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from server.audit.endpoints import router as audit_router
+from server.core.config import Settings
+from server.core.db import make_engine, make_sessionmaker
+from server.core.migrate import is_current, upgrade
+from server.core.ratelimit import SlidingWindow
+from server.patients.endpoints import router as patients_router
+from server.profiles.endpoints import router as profiles_router
+from server.profiles.service import CheckError
+from server.users.endpoints import router as users_router
+
+MAX_BODY = 2 * 1024 * 1024
+
+DESCRIPTION = """\
+Clinicians, patients, versioned tuning profiles and the audit log of exotune.
+
+Log in with `POST /api/v1/auth/login` (form fields `username` = email, `password`) and send
+the token as `Authorization: Bearer <token>`. A clinician sees only the patients of their care
+teams; viewers read, clinicians and admins also write; users, care teams and the audit log are
+for admins.
+"""
+
+
+@dataclass
+class LoginLimits:
+    by_account: SlidingWindow
+    by_address: SlidingWindow
+
+
+class BodyLimit:
+    """Refuse request bodies above MAX_BODY with 413 before reading them."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            for name, value in scope.get("headers", []):
+                if name == b"content-length" and value.isdigit() and int(value) > MAX_BODY:
+                    response = JSONResponse({"detail": f"request body over {MAX_BODY} bytes"},
+                                            status_code=413)
+                    await response(scope, receive, send)
+                    return
+        await self.app(scope, receive, send)
+
+
+def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
+    """The app on ``settings``' database; the embedded default migrates itself."""
+    settings = settings if settings is not None else Settings()
+    engine = make_engine(settings.url)
+    if migrate if migrate is not None else settings.embedded:
+        upgrade(engine)
+    app = FastAPI(title="exotune", version="0.1.0", description=DESCRIPTION)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessions = make_sessionmaker(engine)
+    app.state.login_limits = LoginLimits(
+        SlidingWindow(settings.login_max_failures_per_account, settings.login_window_s),
+        SlidingWindow(settings.login_max_attempts_per_address, 60.0))
+    app.add_middleware(BodyLimit)
+    for router in (users_router, patients_router, profiles_router, audit_router):
+        app.include_router(router)
+
+    @app.exception_handler(CheckError)
+    async def _check_failed(_: Request, exc: CheckError) -> JSONResponse:
+        return exc.response()
+
+    @app.get("/healthz", tags=["health"])
+    def healthz() -> dict[str, str]:
+        """The process is alive."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"], responses={503: {"description": "not ready"}})
+    def readyz() -> JSONResponse:
+        """The database answers and its schema is at the latest migration."""
+        try:
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            current = is_current(engine)
+        except Exception as exc:  # any database failure means not ready
+            return JSONResponse({"status": "unavailable", "detail": type(exc).__name__},
+                                status_code=503)
+        if not current:
+            return JSONResponse({"status": "migrations pending",
+                                 "detail": "run `exotune db upgrade`"}, status_code=503)
+        return JSONResponse({"status": "ready"})
+
+    return app

@@ -1,0 +1,1 @@
+"""Cross-cutting server plumbing: settings, database, security, dependencies."""

@@ -1,0 +1,69 @@
+"""Typed FastAPI dependencies: settings, database session, current user, role checks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import OAuth2PasswordBearer
+from sqlalchemy.orm import Session
+
+from server.core.config import Settings
+from server.core.security import decode_token
+from server.users.models import User
+
+oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/login", auto_error=False)
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    with request.app.state.sessions() as session:
+        yield session
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_db)]
+
+_UNAUTHORIZED = HTTPException(status.HTTP_401_UNAUTHORIZED, "not authenticated: log in and "
+                              "send the token as 'Authorization: Bearer <token>'",
+                              headers={"WWW-Authenticate": "Bearer"})
+
+
+def get_current_user(db: SessionDep, settings: SettingsDep,
+                     token: Annotated[str | None, Depends(oauth2)]) -> User:
+    if not token:
+        raise _UNAUTHORIZED
+    user_id = decode_token(token, settings.signing_key)
+    if user_id is None:
+        raise _UNAUTHORIZED
+    user = db.get(User, user_id)
+    if user is None or not user.is_active:
+        raise _UNAUTHORIZED
+    return user
+
+
+CurrentUser = Annotated[User, Depends(get_current_user)]
+
+
+def require_roles(*roles: str) -> Callable[[User], User]:
+    """A dependency that admits only users with one of ``roles`` (403 otherwise)."""
+
+    def check(user: CurrentUser) -> User:
+        if user.role not in roles:
+            raise HTTPException(status.HTTP_403_FORBIDDEN,
+                                f"this needs the role {' or '.join(roles)}; you are {user.role}")
+        return user
+
+    return check
+
+
+AdminUser = Annotated[User, Depends(require_roles("admin"))]
+EditorUser = Annotated[User, Depends(require_roles("admin", "clinician"))]
+
+
+def client_address(request: Request) -> str:
+    return request.client.host if request.client else ""

@@ -1,0 +1,1 @@
+"""Patients, known by a pseudonymous code and cared for by one care team."""

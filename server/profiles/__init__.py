@@ -1,0 +1,1 @@
+"""Versioned tuning profiles: immutable versions, one active per patient."""

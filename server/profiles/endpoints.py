@@ -1,0 +1,130 @@
+"""Routes: a patient's profile versions, diffs, activation, controller export and import."""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Request, status
+from fastapi.responses import PlainTextResponse
+
+from core_fuzzy import formats
+from core_fuzzy.errors import FormatError
+from server.core.deps import CurrentUser, EditorUser, SessionDep, client_address
+from server.core.schemas import ERRORS, IdPath, Problem
+from server.patients.schemas import PatientOut
+from server.patients.service import get_visible
+from server.profiles import service
+from server.profiles.schemas import (
+    ActivateRequest,
+    CheckFailed,
+    DiffOut,
+    ImportRequest,
+    ProfileCreate,
+    ProfileOut,
+    ProfileSummary,
+)
+from sim_device.settings import TuningProfile
+
+router = APIRouter(prefix="/api/v1/patients/{patient_id}/profiles", tags=["profiles"])
+
+VersionPath = Annotated[int, Path(ge=1, le=2_147_483_647)]
+SAVE_ERRORS = {**ERRORS,
+               409: {"model": Problem, "description": "base_version is not the latest"},
+               422: {"model": CheckFailed | Problem,
+                     "description": "invalid input, or the rule-base checks found errors"}}
+FILENAME = re.compile(r"^(f_Ed|f_Eo)\.(fis|fcl|fll)$")
+MEDIA = {"fis": "text/plain", "fcl": "text/plain", "fll": "text/plain"}
+
+
+@router.get("", response_model=list[ProfileSummary], responses=ERRORS)
+def list_versions(patient_id: IdPath, user: CurrentUser, db: SessionDep) -> list[ProfileSummary]:
+    return service.list_versions(db, get_visible(db, user, patient_id))
+
+
+@router.post("", response_model=ProfileOut, status_code=201, responses=SAVE_ERRORS)
+def create_version(patient_id: IdPath, data: ProfileCreate, user: EditorUser, db: SessionDep,
+                   request: Request) -> ProfileOut:
+    """Save a new version. Checks run first; warnings come back with the saved version."""
+    patient = get_visible(db, user, patient_id)
+    out = service.create_version(db, patient, data.base_version, data.reason, data.spec, user,
+                                 client_address(request))
+    db.commit()
+    return out
+
+
+@router.get("/{version}", response_model=ProfileOut, responses=ERRORS)
+def read_version(patient_id: IdPath, version: VersionPath, user: CurrentUser,
+                 db: SessionDep) -> ProfileOut:
+    patient = get_visible(db, user, patient_id)
+    return service.full(service.get_version(db, patient, version), patient)
+
+
+@router.get("/{version}/diff/{other}", response_model=DiffOut, responses=ERRORS)
+def diff_versions(patient_id: IdPath, version: VersionPath, other: VersionPath,
+                  user: CurrentUser, db: SessionDep) -> DiffOut:
+    """What changed from ``version`` to ``other``, leaf by leaf."""
+    patient = get_visible(db, user, patient_id)
+    a = TuningProfile.model_validate_json(service.get_version(db, patient, version).spec)
+    b = TuningProfile.model_validate_json(service.get_version(db, patient, other).spec)
+    return DiffOut(from_version=version, to_version=other,
+                   changes=service.diff(a.model_dump(mode="json", by_alias=True),
+                                        b.model_dump(mode="json", by_alias=True)))
+
+
+@router.put("/active", response_model=PatientOut, responses=ERRORS)
+def set_active(patient_id: IdPath, data: ActivateRequest, user: EditorUser, db: SessionDep,
+               request: Request) -> PatientOut:
+    """Make a version the patient's active one."""
+    patient = get_visible(db, user, patient_id)
+    service.set_active(db, patient, data.version, data.reason, user, client_address(request))
+    db.commit()
+    return PatientOut.model_validate(patient)
+
+
+@router.get("/{version}/controllers/{filename}", response_class=PlainTextResponse,
+            responses={**ERRORS, 200: {"content": {"text/plain": {}},
+                                       "description": "the controller file"}})
+def export_controller(
+        patient_id: IdPath, version: VersionPath, user: CurrentUser, db: SessionDep,
+        filename: Annotated[str, Path(pattern=FILENAME.pattern,
+                                      description="f_Ed or f_Eo, then .fis, .fcl or .fll")],
+) -> PlainTextResponse:
+    """One controller of a version as a MATLAB .fis, IEC 61131-7 FCL or fuzzylite FLL file."""
+    match = FILENAME.match(filename)
+    if match is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no controller file {filename!r}")
+    name, fmt = match.groups()
+    patient = get_visible(db, user, patient_id)
+    profile = TuningProfile.model_validate_json(service.get_version(db, patient, version).spec)
+    try:
+        text = formats.dumps(getattr(profile.controllers, name), fmt)
+    except FormatError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+    return PlainTextResponse(text, media_type=MEDIA[fmt], headers={
+        "Content-Disposition": f'attachment; filename="{patient.code}_v{version}_{filename}"'})
+
+
+@router.post("/import", response_model=ProfileOut, status_code=201, responses=SAVE_ERRORS)
+def import_controller(patient_id: IdPath, data: ImportRequest, user: EditorUser,
+                      db: SessionDep, request: Request) -> ProfileOut:
+    """A new version whose ``controller`` is read from the file in ``content``."""
+    patient = get_visible(db, user, patient_id)
+    base = (TuningProfile.model_validate_json(
+        service.get_version(db, patient, data.base_version).spec)
+        if data.base_version is not None else TuningProfile())
+    try:
+        spec = formats.loads(data.content, data.format, source=f"{data.controller}.{data.format}")
+    except FormatError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+    if len(spec.inputs) != 2:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            f"{data.controller} needs two inputs; the file has "
+                            f"{len(spec.inputs)}")
+    controllers = base.controllers.model_copy(update={data.controller: spec})
+    profile = TuningProfile.model_validate(
+        {**base.model_dump(by_alias=True), "controllers": controllers.model_dump(by_alias=True)})
+    out = service.create_version(db, patient, data.base_version, data.reason, profile, user,
+                                 client_address(request), action="profile.import")
+    db.commit()
+    return out

@@ -1,0 +1,135 @@
+"""Routes: login, the current user, users (admin) and care teams (admin)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi.security import OAuth2PasswordRequestForm
+from sqlalchemy import select
+
+from server.audit.service import record
+from server.core.deps import AdminUser, CurrentUser, SessionDep, SettingsDep, client_address
+from server.core.schemas import ERRORS, IdPath, Problem
+from server.core.security import DUMMY_HASH, create_token, verify_password
+from server.users import service
+from server.users.models import CareTeam, User
+from server.users.schemas import (
+    MemberAdd,
+    TeamCreate,
+    TeamOut,
+    Token,
+    UserCreate,
+    UserOut,
+    UserUpdate,
+)
+
+router = APIRouter(prefix="/api/v1")
+
+
+@router.post("/auth/login", response_model=Token, tags=["auth"],
+             responses={401: {"model": Problem, "description": "wrong email or password"},
+                        429: {"model": Problem, "description": "too many attempts"}})
+def login(request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()],
+          db: SessionDep, settings: SettingsDep) -> Token:
+    """Exchange email (``username``) and password for a bearer token."""
+    limits = request.app.state.login_limits
+    address = client_address(request)
+    email = form.username.strip().lower()
+    wait = max(limits.by_address.blocked(address), limits.by_account.blocked(email))
+    if wait > 0:
+        record(db, action="auth.login_blocked", actor_id=None, actor_email=email[:254],
+               address=address, reason="too many attempts")
+        db.commit()
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                            f"too many login attempts; try again in {int(wait) + 1} s",
+                            headers={"Retry-After": str(int(wait) + 1)})
+    limits.by_address.hit(address)
+    user = service.by_email(db, email) if len(email) <= 254 else None
+    ok = verify_password(user.password_hash if user else DUMMY_HASH, form.password)
+    if not ok or user is None or not user.is_active:
+        limits.by_account.hit(email)
+        record(db, action="auth.login_failed", actor_id=user.id if user else None,
+               actor_email=email[:254], address=address,
+               reason="inactive account" if ok and user is not None else "wrong credentials")
+        db.commit()
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong email or password",
+                            headers={"WWW-Authenticate": "Bearer"})
+    limits.by_account.reset(email)
+    record(db, action="auth.login", actor_id=user.id, actor_email=user.email, address=address)
+    db.commit()
+    return Token(access_token=create_token(user.id, settings.signing_key,
+                                           settings.token_minutes))
+
+
+@router.get("/auth/me", response_model=UserOut, tags=["auth"], responses=ERRORS)
+def me(user: CurrentUser, db: SessionDep) -> UserOut:
+    """The logged-in user."""
+    return service.user_out(db, user)
+
+
+@router.get("/users", response_model=list[UserOut], tags=["users"], responses=ERRORS)
+def list_users(_: AdminUser, db: SessionDep) -> list[UserOut]:
+    return [service.user_out(db, u) for u in db.scalars(select(User).order_by(User.id))]
+
+
+@router.post("/users", response_model=UserOut, status_code=201, tags=["users"],
+             responses={**ERRORS, 409: {"model": Problem, "description": "email in use"}})
+def create_user(data: UserCreate, actor: AdminUser, db: SessionDep,
+                request: Request) -> UserOut:
+    user = service.create_user(db, data, actor, client_address(request))
+    db.commit()
+    return service.user_out(db, user)
+
+
+@router.get("/users/{user_id}", response_model=UserOut, tags=["users"], responses=ERRORS)
+def read_user(user_id: IdPath, _: AdminUser, db: SessionDep) -> UserOut:
+    return service.user_out(db, service.get_user(db, user_id))
+
+
+@router.patch("/users/{user_id}", response_model=UserOut, tags=["users"],
+              responses={**ERRORS, 409: {"model": Problem, "description": "not allowed"}})
+def update_user(user_id: IdPath, data: UserUpdate, actor: AdminUser, db: SessionDep,
+                request: Request) -> UserOut:
+    user = service.update_user(db, service.get_user(db, user_id), data, actor,
+                               client_address(request))
+    db.commit()
+    return service.user_out(db, user)
+
+
+@router.get("/care-teams", response_model=list[TeamOut], tags=["care teams"], responses=ERRORS)
+def list_teams(user: CurrentUser, db: SessionDep) -> list[TeamOut]:
+    """All teams for an admin; one's own teams otherwise."""
+    teams = db.scalars(select(CareTeam).order_by(CareTeam.id))
+    mine = set(service.team_ids(db, user.id))
+    return [service.team_out(db, t) for t in teams if user.role == "admin" or t.id in mine]
+
+
+@router.post("/care-teams", response_model=TeamOut, status_code=201, tags=["care teams"],
+             responses={**ERRORS, 409: {"model": Problem, "description": "name in use"}})
+def create_team(data: TeamCreate, actor: AdminUser, db: SessionDep,
+                request: Request) -> TeamOut:
+    team = service.create_team(db, data.name, actor, client_address(request))
+    db.commit()
+    return service.team_out(db, team)
+
+
+@router.post("/care-teams/{team_id}/members", response_model=TeamOut, tags=["care teams"],
+             responses=ERRORS)
+def add_member(team_id: IdPath, data: MemberAdd, actor: AdminUser, db: SessionDep,
+               request: Request) -> TeamOut:
+    team = service.get_team(db, team_id)
+    service.add_member(db, team, service.get_user(db, data.user_id), actor,
+                       client_address(request))
+    db.commit()
+    return service.team_out(db, team)
+
+
+@router.delete("/care-teams/{team_id}/members/{user_id}", response_model=TeamOut,
+               tags=["care teams"], responses=ERRORS)
+def remove_member(team_id: IdPath, user_id: IdPath, actor: AdminUser, db: SessionDep,
+                  request: Request) -> TeamOut:
+    team = service.get_team(db, team_id)
+    service.remove_member(db, team, user_id, actor, client_address(request))
+    db.commit()
+    return service.team_out(db, team)
