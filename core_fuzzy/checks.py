@@ -9,6 +9,7 @@ exist, an output beyond its declared range); warnings point at things worth a se
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -24,14 +25,25 @@ from core_fuzzy.spec import ControllerSpec
 NO_FIRE_LEVEL = 1e-9
 #: Default weakest acceptable best firing degree (completeness with margin).
 DEFAULT_EPSILON = 0.05
-#: Budget of grid points for the completeness search.
-GRID_BUDGET = 40_000
+#: Budget of grid points for the completeness search (before refinement): uniform samples
+#: plus every term's breakpoints and the midpoints between them (where gaps open).
+GRID_BUDGET = 1_500
 
 
 def check(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
-    """All findings for ``spec``, errors first."""
+    """All findings for ``spec``, errors first (cached: the checks are pure functions of the
+    spec, and a profile save usually leaves one of its two controllers unchanged)."""
     if not 0.0 < epsilon < 1.0:
         raise ValueError(f"epsilon must lie in (0, 1), got {epsilon}")
+    return list(_check_cached(spec.model_dump_json(), epsilon))
+
+
+@functools.lru_cache(maxsize=512)
+def _check_cached(spec_json: str, epsilon: float) -> tuple[Finding, ...]:
+    return tuple(_check(ControllerSpec.model_validate_json(spec_json), epsilon))
+
+
+def _check(spec: ControllerSpec, epsilon: float) -> list[Finding]:
     found = reference_findings(spec)
     if found:
         # The remaining checks need every reference resolved.
@@ -272,7 +284,7 @@ def reachability(spec: ControllerSpec) -> list[Finding]:
 # --- completeness --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _best_activation(I: np.ndarray, F: np.ndarray, X: np.ndarray) -> np.ndarray:
     """The largest rule activation at each point (column) of X, via the traced kernel."""
     nin = X.shape[0]
@@ -296,9 +308,12 @@ def _axis_candidates(spec: ControllerSpec, n: int) -> list[np.ndarray]:
     axes = []
     for var in spec.inputs:
         lo, hi = var.range
-        locs = sorted(min(max(t.mf.location, lo), hi) for t in var.terms)
-        mids = [0.5 * (a + b) for a, b in itertools.pairwise(locs)]
-        axes.append(np.unique(np.concatenate([_axis_samples(var.range, n), locs, mids])))
+        marks = [lo, hi]
+        for t in var.terms:
+            marks += [t.mf.location, *t.mf.breakpoints()]
+        marks = sorted({min(max(x, lo), hi) for x in marks})
+        mids = [0.5 * (a + b) for a, b in itertools.pairwise(marks)]
+        axes.append(np.unique(np.concatenate([_axis_samples(var.range, n), marks, mids])))
     return axes
 
 
@@ -308,9 +323,12 @@ def completeness(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> l
     n_in = len(spec.inputs)
     per_axis = max(3, int(GRID_BUDGET ** (1.0 / n_in)))
     axes = _axis_candidates(spec, per_axis)
-    while math.prod(len(a) for a in axes) > 4 * GRID_BUDGET and per_axis > 3:
+    while math.prod(len(a) for a in axes) > 2 * GRID_BUDGET and per_axis > 3:
         per_axis = max(3, per_axis // 2)
         axes = _axis_candidates(spec, per_axis)
+    while math.prod(len(a) for a in axes) > 8 * GRID_BUDGET:
+        # Many terms on many inputs: thin the candidate lists evenly.
+        axes = [a[::2] if len(a) > 3 else a for a in axes]
     grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(n_in, -1)
     best = _best_activation(ints, floats, np.ascontiguousarray(grid))
     k = int(np.argmin(best))

@@ -46,6 +46,11 @@ class _MF(BaseModel):
         """A representative x used to order terms along their input (the peak or its middle)."""
         raise NotImplementedError
 
+    def breakpoints(self) -> list[float]:
+        """x values where the shape changes character (feet, shoulders, flanks): where gaps
+        between terms begin and end, searched first by the completeness check."""
+        raise NotImplementedError
+
     def __call__(self, x: np.ndarray | float) -> np.ndarray:
         """Membership degree of ``x`` (any shape); NaN in gives NaN out."""
         arr = np.asarray(x, dtype=np.float64)
@@ -64,6 +69,9 @@ class Gaussian(_MF):
 
     def params(self) -> list[float]:
         return [self.center, self.sigma]
+
+    def breakpoints(self) -> list[float]:
+        return [self.center + k * self.sigma for k in (-3, -2, -1, 0, 1, 2, 3)]
 
     @property
     def location(self) -> float:
@@ -86,6 +94,9 @@ class Triangular(_MF):
         return self
 
     def params(self) -> list[float]:
+        return [self.a, self.b, self.c]
+
+    def breakpoints(self) -> list[float]:
         return [self.a, self.b, self.c]
 
     @property
@@ -113,6 +124,9 @@ class Trapezoidal(_MF):
     def params(self) -> list[float]:
         return [self.a, self.b, self.c, self.d]
 
+    def breakpoints(self) -> list[float]:
+        return [self.a, self.b, self.c, self.d]
+
     @property
     def location(self) -> float:
         return 0.5 * (self.b + self.c)
@@ -129,6 +143,9 @@ class Bell(_MF):
     def params(self) -> list[float]:
         return [self.center, self.width, self.slope]
 
+    def breakpoints(self) -> list[float]:
+        return [self.center + k * self.width for k in (-2, -1, 0, 1, 2)]
+
     @property
     def location(self) -> float:
         return self.center
@@ -143,6 +160,11 @@ class Sigmoid(_MF):
 
     def params(self) -> list[float]:
         return [self.center, self.slope]
+
+    def breakpoints(self) -> list[float]:
+        if self.slope == 0:
+            return [self.center]
+        return [self.center + k / abs(self.slope) for k in (-4, -2, 0, 2, 4)]
 
     @property
     def location(self) -> float:
@@ -161,6 +183,11 @@ class Gaussian2(_MF):
 
     def params(self) -> list[float]:
         return [self.left_center, self.left_sigma, self.right_center, self.right_sigma]
+
+    def breakpoints(self) -> list[float]:
+        return [self.left_center - 2 * self.left_sigma, self.left_center - self.left_sigma,
+                self.left_center, self.right_center, self.right_center + self.right_sigma,
+                self.right_center + 2 * self.right_sigma]
 
     @property
     def location(self) -> float:
@@ -192,6 +219,9 @@ class PiecewiseLinear(_MF):
         for x, y in self.points:
             flat += [x, y]
         return flat
+
+    def breakpoints(self) -> list[float]:
+        return [x for x, _ in self.points]
 
     @property
     def location(self) -> float:
