@@ -12,16 +12,20 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 from scipy import signal
 
 from core_fuzzy.intention import ema_alpha, rest_threshold
 from core_fuzzy.tuner import Muscle, clamp_gain
 from sim_device import model as M
 from sim_device.params import ModelParams, pack
-from sim_device.settings import DeviceSettings
+from sim_device.settings import DeviceSettings, KpSetting, Threshold
 from sim_device.tasks import Task, plan_rows, task
 
 FS = 1.0 / M.DT
+# The setters accept exactly what DeviceSettings accepts.
+_THRESHOLD = TypeAdapter(Threshold)
+_KP = TypeAdapter(KpSetting)
 
 
 @dataclass(frozen=True)
@@ -122,8 +126,11 @@ class SimulatedDevice:
 
     def set_thresholds(self, bicep: float, tricep: float) -> None:
         for name, v in (("bicep", bicep), ("tricep", tricep)):
-            if not (math.isfinite(v) and 0.0 < v <= 100.0):
-                raise ValueError(f"{name} threshold must lie in (0, 100] %, got {v!r}")
+            try:
+                _THRESHOLD.validate_python(v)
+            except ValidationError:
+                raise ValueError(f"{name} threshold must be a number in [1, 100] %, "
+                                 f"got {v!r}") from None
         self._s["threshold_b"] = bicep
         self._s["threshold_t"] = tricep
 
@@ -139,8 +146,11 @@ class SimulatedDevice:
         self._s["movement"] = M.MOVEMENTS.index(movement)
 
     def set_kp(self, k_p: float) -> None:
-        if not (math.isfinite(k_p) and k_p > 0):
-            raise ValueError(f"k_p must be a positive number, got {k_p!r}")
+        try:
+            _KP.validate_python(k_p)
+        except ValidationError:
+            raise ValueError(f"k_p must be a number in (0, 10] (deg/s) per %, got {k_p!r}") \
+                from None
         self._p["k_p"] = k_p
 
     @property
@@ -198,6 +208,12 @@ class SimulatedDevice:
         plan[:, M.P_OVT] = override_t
         return plan
 
+    def rest(self, n: int) -> np.ndarray:
+        """n steps of relaxed rest (activation at c_0) in the start posture, device in its
+        current mode; the task plan does not advance."""
+        p = self.params
+        return self._run(self._hold_plan(n, p.c_0, p.c_0))
+
     def _settle(self, seconds: float) -> None:
         mode = self._s["mode"].copy()
         self._s["mode"] = M.MODE_STANDBY
@@ -240,14 +256,29 @@ class SimulatedDevice:
         cal = Calibration(env_max_b, env_max_t, theta_i, width_i)
         self.set_calibration(cal)
         self._s["mode"] = mode
+        self._reposition()
         self._settle(1.0)
         return cal
+
+    def _reposition(self) -> None:
+        """The clinician places the arm back in the task's start posture: maximal
+        contractions overpower the 8 N·m motor, so they are not isometric."""
+        start = math.radians(self.task.start_deg)
+        s = self._s
+        for name in ("theta_h", "theta_o"):
+            s[name] = start
+        for name in ("omega_h", "omega_o", "servo_int", "hum_int", "tau_net"):
+            s[name] = 0.0
+        s["hist"][0, :, 0] = start
+        s["hist"][0, :, 1] = 0.0
 
     def set_calibration(self, cal: Calibration) -> None:
         for name, v in (("env_max_b", cal.env_max_b), ("env_max_t", cal.env_max_t),
                         ("width_i", cal.width_i)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"calibration {name} must be positive, got {v!r}")
+        if not math.isfinite(cal.theta_i):
+            raise ValueError(f"calibration theta_i must be finite, got {cal.theta_i!r}")
         self._s["env_max_b"] = cal.env_max_b
         self._s["env_max_t"] = cal.env_max_t
         self._s["theta_i"] = cal.theta_i

@@ -56,12 +56,24 @@ def area(v: np.ndarray, baseline: float = 0.0) -> float:
 
 
 def calibrate(params: ModelParams, seed: int) -> tuple[Calibration, dict[str, float]]:
-    """The device's calibration for this patient, and each pad's voltage at rest."""
+    """The device's calibration for this patient, and each pad's voltage at a relaxed rest
+    in the vertical task's start posture (see ``rest_voltages`` for every task)."""
     dev = SimulatedDevice("vertical", params, seed=seed)
     cal = dev.calibrate()
-    rest = dev.advance(1000)
-    dev_rest = {m: float(np.median(rest[:, PAD_COLUMN[m]])) for m in MUSCLES}
-    return cal, dev_rest
+    return cal, rest_voltages(params, cal, seed)["vertical"]
+
+
+def rest_voltages(params: ModelParams, cal: Calibration,
+                  seed: int) -> dict[str, dict[str, float]]:
+    """Per task, each pad's median voltage over 1 s of relaxed rest in the start posture,
+    after 1 s to settle: the baseline of ``r_above_rest``."""
+    out = {}
+    for task_name in TASKS:
+        dev = SimulatedDevice(task(task_name), params, seed=seed)
+        dev.set_calibration(cal)
+        rest = dev.rest(2000)[1000:]
+        out[task_name] = {m: float(np.median(rest[:, PAD_COLUMN[m]])) for m in MUSCLES}
+    return out
 
 
 def run_trial(params: ModelParams, task_name: str, scenario: str, profile: TuningProfile,
@@ -119,7 +131,8 @@ def run_patient(params: ModelParams, profile: TuningProfile, seed: int,
                 progress: Callable[[], None] | None = None,
                 keep: bool = False) -> tuple[list[dict[str, object]], list[Trial]]:
     """All 18 cells (2 muscles x 3 tasks x 3 scenarios) for one patient."""
-    cal, rest_v = calibrate(params, seed)
+    cal, _ = calibrate(params, seed)
+    rest_by_task = rest_voltages(params, cal, seed)
     cells: list[dict[str, object]] = []
     trials: list[Trial] = []
     for ti, task_name in enumerate(TASKS):
@@ -130,6 +143,7 @@ def run_patient(params: ModelParams, profile: TuningProfile, seed: int,
             if keep:
                 trials += [manual, fuzzy]
             quality = intention_quality(fuzzy.telemetry)
+            rest_v = rest_by_task[task_name]
             for muscle in MUSCLES:
                 col = PAD_COLUMN[muscle]
                 a_m = area(manual.telemetry[:, col])

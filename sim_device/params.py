@@ -7,6 +7,7 @@ NumPy record whose fields carry the same names, so the equations in ``model.py``
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import numpy as np
@@ -99,6 +100,17 @@ class ModelParams(BaseModel):
         if self.envelope_hz >= 50.0:
             raise ValueError(f"envelope_hz {self.envelope_hz} is not a low-pass envelope "
                              "(use < 50 Hz)")
+        # Semi-implicit Euler at 1 ms is stable while dt * ω_n stays well below 2; keep a
+        # margin for the stiffest coupling (cuff, end stops) on the lightest body.
+        j_min = min(self.J_h, self.J_o)
+        for what, stiffness in (("cuff k_c r_c^2", self.k_c * self.r_c ** 2),
+                                ("end stop k_stop", self.k_stop)):
+            omega_n = math.sqrt(stiffness / j_min)
+            if omega_n * 1e-3 > 0.5:
+                raise ValueError(
+                    f"{what} = {stiffness:.4g} N·m/rad on an inertia of {j_min:.4g} kg·m² "
+                    f"oscillates at {omega_n:.4g} rad/s: too fast for the 1 kHz integration "
+                    "(needs < 500 rad/s); lower the stiffness or raise the inertia")
         return self
 
 

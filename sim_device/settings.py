@@ -15,6 +15,7 @@ Mode = Literal["standby", "bicep", "tricep", "dual"]
 Movement = Literal["constant", "proportional", "exponential"]
 Gain = Annotated[float, Strict(), Field(ge=GAIN_MIN, le=GAIN_MAX, allow_inf_nan=False)]
 Threshold = Annotated[float, Strict(), Field(ge=1.0, le=100.0, allow_inf_nan=False)]
+KpSetting = Annotated[float, Strict(), Field(gt=0.0, le=10.0, allow_inf_nan=False)]
 
 
 class DeviceSettings(BaseModel):
@@ -28,7 +29,7 @@ class DeviceSettings(BaseModel):
     threshold_tricep: Threshold = 20.0
     gain_bicep: Gain = GAIN_DEFAULT
     gain_tricep: Gain = GAIN_DEFAULT
-    k_p: Annotated[float, Strict(), Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 1.5
+    k_p: KpSetting = 1.5
 
 
 class Controllers(BaseModel):

@@ -114,10 +114,6 @@ def test_intention_rises_during_movement_phases(vertical_run) -> None:
     assert np.mean(ih[intent == 1.0]) > np.mean(ih[intent == 0.0])
 
 
-@pytest.mark.xfail(strict=True, reason="calibrate()'s MVC phases are not isometric: the "
-                   "wearer (12 N·m) overpowers the 8 N·m standby servo, the tricep MVC leaves "
-                   "the arm at the extension stop (θ ≈ 0.1°) and the 1 s settle in standby "
-                   "cannot bring it back to the task's start posture (20°)")
 def test_calibration_leaves_the_arm_at_the_start_posture() -> None:
     dev = SimulatedDevice("vertical", seed=0)
     dev.calibrate()
@@ -145,9 +141,6 @@ def test_set_calibration_rejects_bad_values(cal, name) -> None:
         dev.set_calibration(cal)
 
 
-@pytest.mark.xfail(strict=True, reason="set_calibration validates env_max and width_i but not "
-                   "theta_i: Calibration(1, 1, nan, 0.02) is accepted and I_h then freezes "
-                   "(intention_step holds on non-finite input) without any error")
 def test_set_calibration_rejects_a_non_finite_intention_threshold() -> None:
     dev = SimulatedDevice("vertical", seed=0)
     with pytest.raises(ValueError, match="theta_i"):
@@ -376,11 +369,11 @@ def test_plan_is_periodic_beyond_the_trial() -> None:
 @pytest.mark.parametrize(("call", "fragment"), [
     (lambda d: d.set_mode("foo"), "unknown mode 'foo'; modes are standby, bicep, tricep, dual"),
     (lambda d: d.set_movement_type("fast"), "unknown movement type 'fast'"),
-    (lambda d: d.set_thresholds(math.nan, 1.0), "bicep threshold must lie in (0, 100]"),
+    (lambda d: d.set_thresholds(math.nan, 1.0), "bicep threshold must be a number in [1, 100] %"),
     (lambda d: d.set_thresholds(10.0, 0.0), "tricep threshold"),
     (lambda d: d.set_thresholds(10.0, 101.0), "tricep threshold"),
     (lambda d: d.set_thresholds(-5.0, 10.0), "bicep threshold"),
-    (lambda d: d.set_kp(0.0), "k_p must be a positive number"),
+    (lambda d: d.set_kp(0.0), "k_p must be a number in (0, 10]"),
     (lambda d: d.set_kp(math.inf), "k_p"),
     (lambda d: d.advance(-1), "n must be >= 0, got -1"),
 ])
@@ -393,9 +386,6 @@ def test_device_rejects_bad_input_with_a_clear_message(call, fragment) -> None:
     assert dev._s["threshold_b"][0] == before[2]["threshold_b"][0]
 
 
-@pytest.mark.xfail(strict=True, reason="the streaming setters accept values DeviceSettings "
-                   "refuses: set_thresholds(0.5, 0.5) (DeviceSettings needs >= 1 %) and "
-                   "set_kp(1000.0) (DeviceSettings needs <= 10)")
 @pytest.mark.parametrize("call", [lambda d: d.set_thresholds(0.5, 0.5),
                                   lambda d: d.set_kp(1000.0)], ids=["threshold", "k_p"])
 def test_device_setters_accept_what_device_settings_accepts(call) -> None:

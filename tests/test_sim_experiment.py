@@ -64,18 +64,20 @@ def test_area_is_trapezoidal_above_the_baseline() -> None:
     assert E.area(np.array([1.0])) == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="experiment.calibrate measures the 'rest' pad voltages "
-                   "in the first second of the vertical task right after calibrate(), while "
-                   "the wearer lifts the arm back from the extension stop: rest = "
-                   "{bicep: 1.348 V, tricep: 0.0 V} for ModelParams(), seed 0, whereas the "
-                   "preload voltage is 0.664 V and a settled rest reads 0.547/0.762 V; so "
-                   "r_above_rest == r for every tricep cell")
-def test_rest_baseline_is_the_preload_voltage(default_cal) -> None:
+def test_rest_baseline_is_a_settled_relaxed_rest_per_task(default_cal) -> None:
+    # The baseline of r_above_rest is what the pads read at a relaxed rest in each task's
+    # start posture: the preload alone on a table (no gravity torque), the preload plus the
+    # arm hanging on the cuff in the vertical task (extension side loaded, flexion side
+    # unloaded).
     p = ModelParams()
-    _, rest = default_cal
+    cal, rest = default_cal
     preload = M.pad_voltage(p.f_pre, pack(p)[0])
-    for muscle in E.MUSCLES:
-        assert rest[muscle] == pytest.approx(preload, abs=0.25), muscle
+    by_task = E.rest_voltages(p, cal, 0)
+    assert rest == by_task["vertical"]
+    for task_name in ("horizontal", "push"):
+        for muscle in E.MUSCLES:
+            assert by_task[task_name][muscle] == pytest.approx(preload, abs=0.05)
+    assert by_task["vertical"]["tricep"] > preload > by_task["vertical"]["bicep"]
 
 
 # --- trials --------------------------------------------------------------------------------------

@@ -157,15 +157,12 @@ def test_params_are_frozen() -> None:
         p.m_h = 2.0  # type: ignore[misc]
 
 
-@pytest.mark.xfail(strict=True, reason="ModelParams accepts parameters that make the 1 kHz "
-                   "semi-implicit Euler unstable; the device then streams inf/NaN telemetry "
-                   "without any error (e.g. J_h=1e-5 -> theta_deg ~8e17 and NaN)")
 @pytest.mark.parametrize("fields", [{"J_h": 1e-5}, {"k_c": 1e8}])
 def test_accepted_parameters_simulate_finitely(fields) -> None:
-    try:
-        p = ModelParams(**fields)
-    except ValidationError:
-        return  # rejecting them is a fine answer too
+    with pytest.raises(ValidationError, match="too fast for the 1 kHz integration"):
+        ModelParams(**fields)
+    # The limit itself: the stiffest accepted cuff still simulates finitely.
+    p = ModelParams(k_c=0.49e3 ** 2 * 0.071 / 0.15 ** 2 * 0.99)
     tel = SimulatedDevice("vertical", p, seed=0).advance(3000)
     assert np.isfinite(tel).all()
 
