@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Generic, Literal, Protocol, TypeVar, cast
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from core_fuzzy.membership import Finite, MembershipFunction
 
@@ -13,13 +13,6 @@ NAME_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]*$"
 _NAME_RE = re.compile(NAME_PATTERN)
 Name = Annotated[str, Field(pattern=NAME_PATTERN, max_length=64,
                             description="An identifier: letters, digits and _, not first a digit")]
-
-
-def _check_range(rng: tuple[float, float], what: str) -> tuple[float, float]:
-    lo, hi = rng
-    if not lo < hi:
-        raise ValueError(f"{what} range needs min < max, got [{lo}, {hi}]")
-    return rng
 
 
 class Term(BaseModel):
@@ -31,31 +24,48 @@ class Term(BaseModel):
     mf: MembershipFunction
 
 
-class InputVariable(BaseModel):
-    """An input: values outside ``range`` are clipped to it before fuzzification."""
+class _Named(Protocol):
+    name: str
+
+
+T = TypeVar("T", bound=BaseModel)
+
+
+class _Variable(BaseModel, Generic[T]):
+    """What inputs and the output share: a name, a range [min, max] and uniquely named terms."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    _kind: ClassVar[str] = "variable"
 
     name: Name
     range: tuple[Finite, Finite]
-    terms: list[Term] = Field(min_length=1)
+    terms: list[T] = Field(min_length=1)
     description: str = ""
 
-    @field_validator("range")
-    @classmethod
-    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
-        return _check_range(v, "input")
-
     @model_validator(mode="after")
-    def _unique(self) -> InputVariable:
-        _unique_names([t.name for t in self.terms], f"input {self.name!r}")
+    def _valid(self) -> _Variable[T]:
+        lo, hi = self.range
+        if not lo < hi:
+            raise ValueError(f"{self._kind} range needs min < max, got [{lo}, {hi}]")
+        seen: set[str] = set()
+        for t in self.terms:
+            name = cast(_Named, t).name
+            if name in seen:
+                raise ValueError(f"{self._kind} {self.name!r} has two terms named {name!r}")
+            seen.add(name)
         return self
 
-    def term(self, name: str) -> Term:
+    def term(self, name: str) -> T:
         for t in self.terms:
-            if t.name == name:
+            if cast(_Named, t).name == name:
                 return t
         raise KeyError(name)
+
+
+class InputVariable(_Variable[Term]):
+    """An input: values outside ``range`` are clipped to it before fuzzification."""
+
+    _kind: ClassVar[str] = "input"
 
 
 class Constant(BaseModel):
@@ -89,39 +99,10 @@ class OutputTerm(BaseModel):
     consequent: Consequent
 
 
-class OutputVariable(BaseModel):
+class OutputVariable(_Variable[OutputTerm]):
     """The output; ``range`` documents the intended output span and is checked, not clipped."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    name: Name
-    range: tuple[Finite, Finite]
-    terms: list[OutputTerm] = Field(min_length=1)
-    description: str = ""
-
-    @field_validator("range")
-    @classmethod
-    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
-        return _check_range(v, "output")
-
-    @model_validator(mode="after")
-    def _unique(self) -> OutputVariable:
-        _unique_names([t.name for t in self.terms], f"output {self.name!r}")
-        return self
-
-    def term(self, name: str) -> OutputTerm:
-        for t in self.terms:
-            if t.name == name:
-                return t
-        raise KeyError(name)
-
-
-def _unique_names(names: list[str], where: str) -> None:
-    seen: set[str] = set()
-    for n in names:
-        if n in seen:
-            raise ValueError(f"{where} has two terms named {n!r}")
-        seen.add(n)
+    _kind: ClassVar[str] = "output"
 
 
 def is_name(text: str) -> bool:
