@@ -46,15 +46,21 @@ TARGET_BATCH_NS = 5.0
 # --- timing --------------------------------------------------------------------------------
 
 
-def best_of(fn: Callable[[], object], repeat: int) -> float:
-    """The shortest of ``repeat`` timed runs of fn(), in seconds (after one warm-up run)."""
+MEDIANS: dict[str, list[float]] = {}  # label -> medians of the timed runs, for the notes
+
+
+def best_of(fn: Callable[[], object], repeat: int, label: str = "") -> float:
+    """The shortest of ``repeat`` timed runs of fn(), in seconds (after one warm-up run); with
+    a label, the median is kept in MEDIANS too."""
     fn()
-    best = math.inf
+    times = []
     for _ in range(repeat):
         t = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+        times.append(time.perf_counter() - t)
+    if label:
+        MEDIANS.setdefault(label, []).append(float(np.median(times)))
+    return min(times)
 
 
 def scalar_us(call: Callable[[float, float], float], points: Sequence[tuple[float, float]],
@@ -359,15 +365,15 @@ def bench_preset(name: str, rng: np.random.Generator, rep: int, n_scalar: int,
     sdiff["simpful"] = check(sf_call, few_sf)
 
     # batch -----------------------------------------------------------------------------
-    def per_point(fn: Callable[[], object], r: int = 3 * rep) -> float:
-        return best_of(fn, r) / N_BATCH * 1e9
+    def per_point(fn: Callable[[], object], r: int = 3 * rep, label: str = "") -> float:
+        return best_of(fn, r, label) / N_BATCH * 1e9
 
-    bat["core"] = per_point(lambda: ctrl.evaluate_batch(x1, x2))
+    bat["core"] = per_point(lambda: ctrl.evaluate_batch(x1, x2), label="core")
     bdiff["core"] = 0.0
     X = np.stack([x1, x2])
     kout = np.empty(N_BATCH)
     kst = np.empty(N_BATCH, dtype=np.int8)
-    bat["kernel"] = per_point(lambda: K.eval_batch(ints, floats, X, kout, kst))
+    bat["kernel"] = per_point(lambda: K.eval_batch(ints, floats, X, kout, kst), label="kernel")
     bdiff["kernel"] = float(np.max(np.abs(kout - ref)))
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
@@ -451,8 +457,11 @@ def main(argv: list[str] | None = None) -> int:
                    f"One call on {N_BATCH:,} random in-range points, best of {3 * rep} "
                    "(numpy, pyfuzzylite fewer); simpful has no batch mode, so it is a Python "
                    f"loop over the first {N_BATCH // 50:,} points, scaled. `evaluate_batch` "
-                   "includes its checks and the stacking of the inputs into one array. Target: "
-                   f"core_fuzzy <= {TARGET_BATCH_NS} ns/point.")
+                   "includes its checks and the stacking of the inputs into one array. Medians "
+                   "of the same runs: evaluate_batch "
+                   + " / ".join(f"{v / N_BATCH * 1e9:.2f}" for v in MEDIANS["core"])
+                   + ", kernel " + " / ".join(f"{v / N_BATCH * 1e9:.2f}" for v in MEDIANS["kernel"])
+                   + f" ns/point. Target: core_fuzzy <= {TARGET_BATCH_NS} ns/point.")
     if ctimes:
         lab = ("import", "first evaluate", "first evaluate_batch", "first trace")
         lines += ["| compile / first call (s) | " + " | ".join(lab) + " | total |",

@@ -10,20 +10,21 @@ two array arguments only. Three entry points share the same equations:
 * ``trace_point``: one point, also returning every term's membership and every rule's
   activation (traced path).
 
-What makes them fast (measured, see docs/benchmarks.md):
+What makes them fast (measured; see docs/benchmarks.md):
 
-* Scalar: one compiled ``infer`` does every step in its body (calls between compiled
-  functions that pass arrays are not free); its arrays are "borrowed" (no reference counting:
-  numba's atomic incref/decref pairs cost more than the arithmetic), its scratch lives on the
-  stack, and indices are unsigned (numba adds a negative-index wraparound to every signed
-  array access).
-* Batch: every step is a loop over a block of points whose body is branch-free: the
-  membership kind, the rule's join operator and the consequent kind are chosen outside the
-  loops (a switch inside a loop keeps LLVM from vectorizing it), and the functions holding
-  the loops ask for 512-bit vectors where the CPU has them.
+* Scalar: one compiled ``infer`` does every step in its own body (calls between compiled
+  functions that pass arrays are not free) and LLVM inlines it into each entry point; its
+  arrays are "borrowed" (no reference counting: numba's atomic incref/decref pairs cost more
+  than the arithmetic), its scratch lives on the stack, and its indices are unsigned (numba
+  adds a negative-index wraparound to every signed array access).
+* Batch: every step is a loop over a block of points with a branch-free body: the membership
+  kind, the join operator and the consequent kind are chosen outside the loops (a switch in a
+  loop keeps LLVM from vectorizing it); runs of plain rules share one pass; the sums live on
+  the stack, where LLVM can see they alias nothing; and the functions holding the loops ask
+  for 512-bit vectors where the CPU has them.
 * ``fastmath={"contract"}`` only (FMA contraction): NaN and infinity keep their meaning.
-  ``error_model="numpy"``: no zero-division checks inside loops (every division is guarded by
-  the equations or by validated parameters).
+  ``error_model="numpy"``: no zero-division branches inside loops (every division is guarded
+  by the equations or by validated parameters).
 
 Numba has no vectorizable ``exp`` without Intel's SVML patch (not in the PyPI llvmlite), so
 ``vexp`` is a branch-free polynomial exp that LLVM can vectorize.
@@ -79,7 +80,9 @@ _LN2_HI = 0.6931471803691238
 _LN2_LO = 1.9082149292705877e-10
 _SHIFT = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer
 _SHIFT_BITS = 0x4338000000000000  # its bits
-# Minimax (relative error) coefficients of exp(r) = 1 + r (E1 + r (E2 + ...)), |r| <= ln2/2.
+# Minimax (relative error) coefficients of exp(r) = 1 + r (E1 + r (E2 + ...)), |r| <= ln2/2,
+# from a Remez exchange in long double: 4.4e-16 in theory, 6.7e-16 measured in double
+# arithmetic against numpy.exp (the constant term is exactly 1, so exp(0) == 1).
 _E1 = 1.0000000000000122
 _E2 = 0.500000000000001
 _E3 = 0.16666666666492996
@@ -93,7 +96,9 @@ _E10 = 2.7632726895835825e-07
 
 
 def _jit(**options: object) -> Callable[..., object]:
-    return nb.njit(cache=True, fastmath=_FM, error_model="numpy", **options)  # type: ignore[no-any-return]
+    jit: Callable[..., object] = nb.njit(cache=True, fastmath=_FM, error_model="numpy",
+                                         **options)
+    return jit
 
 
 # --- intrinsics ----------------------------------------------------------------------------
@@ -115,17 +120,32 @@ def _f64_to_bits(typingctx, x):  # type: ignore[no-untyped-def]  # noqa: ANN001,
     return types.int64(types.float64), codegen
 
 
+def _borrowed(context, builder, ty, val):  # noqa: ANN001, ANN202
+    if isinstance(ty, types.Array):
+        ary = context.make_array(ty)(context, builder, value=val)
+        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
+        return ary._getvalue()
+    for k, ety in enumerate(ty):  # a tuple of arrays
+        val = builder.insert_value(
+            val, _borrowed(context, builder, ety, builder.extract_value(val, k)), k)
+    return val
+
+
 def _borrow_codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
-    ary = context.make_array(signature.args[0])(context, builder, value=args[0])
-    ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
-    return ary._getvalue()
+    return _borrowed(context, builder, signature.args[0], args[0])
+
+
+def _borrowable(ty: types.Type) -> bool:
+    return isinstance(ty, types.Array) or (
+        isinstance(ty, types.BaseTuple) and all(isinstance(t, types.Array) for t in ty))
 
 
 @intrinsic
 def _borrow(typingctx, arr):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
-    """The same array without its reference count, for use while the caller holds it:
-    inner functions then pay no atomic incref/decref. It must not outlive the call."""
-    if not isinstance(arr, types.Array):
+    """The same array (or tuple of arrays) without its reference count, for use while the
+    caller holds it: inner functions then pay no atomic incref/decref. It must not outlive
+    the call."""
+    if not _borrowable(arr):
         return None
     return arr(arr), _borrow_codegen
 
@@ -648,8 +668,9 @@ def _block(I: np.ndarray, F: np.ndarray, X: np.ndarray, s: int, m: int, buf: np.
     for i in range(nin):
         lo_i = F[lo + i]
         hi_i = F[hi + i]
+        xi = X[i]
         for p in range(mu_):
-            v = X[i, su + p]
+            v = xi[su + p]
             ok = v - v == 0.0  # v is finite
             nbad += not ok
             # A non-finite point is computed on a harmless value and flagged at the end.
@@ -768,7 +789,7 @@ def _block(I: np.ndarray, F: np.ndarray, X: np.ndarray, s: int, m: int, buf: np.
     if nbad:
         for p in range(mu_):
             for i in range(nin):
-                if not math.isfinite(X[i, su + p]):
+                if not math.isfinite(X[i][su + p]):
                     out[su + p] = np.nan
                     status[su + p] = STATUS_NONFINITE
 
@@ -778,7 +799,7 @@ def _chunk(I: np.ndarray, F: np.ndarray, X: np.ndarray, b0: int, b1: int, out: n
            status: np.ndarray) -> None:
     """Blocks b0 .. b1-1 of the points, with one scratch buffer for all of them (rows padded
     so that they are not 4 KiB apart: loads from one row would wait on stores to another)."""
-    n = X.shape[1]
+    n = out.size
     nrow = I[H_NIN] + I[H_NTERM] + 3
     owner = np.empty((nrow, _BLOCK + 8))
     buf = _borrow(owner)
@@ -793,13 +814,16 @@ def _chunk(I: np.ndarray, F: np.ndarray, X: np.ndarray, b0: int, b1: int, out: n
 def eval_batch(I: np.ndarray, F: np.ndarray, X: np.ndarray, out: np.ndarray,
                status: np.ndarray) -> None:
     """Outputs for the points in the columns of X (n_inputs x n) into out; status[p] gets the
-    STATUS_* code of point p (non-finite points get NaN, no-fire points the fallback)."""
+    STATUS_* code of point p (non-finite points get NaN, no-fire points the fallback).
+
+    X may also be a tuple of n_inputs arrays of n points each (the caller's input arrays as
+    they are, saving the copy into one array): X[i] is input i either way."""
     I = _borrow_ro(I)
     F = _borrow_ro(F)
     X = _borrow(X)
     out = _borrow(out)
     status = _borrow(status)
-    nblk = (X.shape[1] + _BLOCK - 1) // _BLOCK
+    nblk = (out.size + _BLOCK - 1) // _BLOCK
     nchunk = min(_num_threads(), nblk)
     if nchunk <= 1:
         _chunk(I, F, X, 0, nblk, out, status)
