@@ -308,20 +308,29 @@ class Controller:
             raise TypeError(f"controller {self.name!r}: input arrays must be numeric and "
                             f"broadcastable: {exc}") from None
         shape = cols[0].shape
-        X = np.empty((n, cols[0].size), dtype=np.float64)
-        for i, c in enumerate(cols):
-            X[i] = c.ravel()
-        out = np.empty(X.shape[1], dtype=np.float64)
-        status = np.empty(X.shape[1], dtype=np.int8)
-        if X.shape[1]:
+        size = cols[0].size
+        X: np.ndarray | tuple[np.ndarray, ...]
+        same = [a.astype(np.float64, copy=False) for a in raw]
+        if (all(a.shape == shape and a.flags.c_contiguous for a in same)
+                and len({a.flags.writeable for a in same}) == 1):
+            # The caller's arrays as they are (no broadcasting, no copy): a tuple for the kernel.
+            X = tuple(a.reshape(-1) for a in same)
+        else:
+            X = np.empty((n, size), dtype=np.float64)
+            for i, c in enumerate(cols):
+                X[i] = c.ravel()
+        out = np.empty(size, dtype=np.float64)
+        status = np.empty(size, dtype=np.int8)
+        if size:
             with _BATCH_LOCK:
                 K.eval_batch(self.I, self.F, X, out, status)
-        if X.shape[1] and status.max() != K.STATUS_OK:
+        if size and status.max() != K.STATUS_OK:
             bad = np.flatnonzero(status == K.STATUS_NONFINITE)
             if bad.size:
                 p = int(bad[0])
                 where = np.unravel_index(p, shape) if shape else ()
-                for name, v in zip(self.input_names, X[:, p], strict=True):
+                for name, col in zip(self.input_names, X, strict=True):
+                    v = col[p]
                     if not np.isfinite(v):
                         label = f"{name}[{', '.join(map(str, where))}]" if shape else name
                         raise NonFiniteInputError(self.name, label, float(v))
