@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy import text
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.audit.endpoints import router as audit_router
@@ -20,6 +27,7 @@ from server.profiles.service import CheckError
 from server.users.endpoints import router as users_router
 
 MAX_BODY = 2 * 1024 * 1024
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 DESCRIPTION = """\
 Clinicians, patients, versioned tuning profiles and the audit log of exotune.
@@ -54,6 +62,34 @@ class BodyLimit:
         await self.app(scope, receive, send)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` as strict JSON can carry it: a 422 echoes the input, and the input can hold
+    what JSON cannot (the literals NaN and Infinity that Python's parser takes; lone
+    surrogates from \\ud800-style escapes), which would turn the 422 into a 500."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {json_safe(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
+    """The methods some route serves at the path of ``scope`` (for a 405's Allow header).
+
+    Starlette lists only the methods of the first route whose path matches, and FastAPI has one
+    route per method, so ``OPTIONS /api/v1/users`` would advertise GET but not POST."""
+    allowed = []
+    for method in METHODS:
+        probe = {**scope, "method": method}
+        if any(route.matches(probe)[0] is Match.FULL for route in app.router.routes):
+            allowed.append(method)
+    return allowed
+
+
 def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
     """The app on ``settings``' database; the embedded default migrates itself."""
     settings = settings if settings is not None else Settings()
@@ -70,6 +106,18 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     app.add_middleware(BodyLimit)
     for router in (users_router, patients_router, profiles_router, audit_router):
         app.include_router(router)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 405:
+            exc.headers = {**(exc.headers or {}),
+                           "Allow": ", ".join(allowed_methods(app, request.scope))}
+        return await http_exception_handler(request, exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))},
+                            status_code=422)
 
     @app.exception_handler(CheckError)
     async def _check_failed(_: Request, exc: CheckError) -> JSONResponse:

@@ -11,10 +11,10 @@ from pydantic import BaseModel, ConfigDict
 from sqlalchemy import select
 
 from server.audit.models import AuditEntry
-from server.core.deps import AdminUser, SessionDep
-from server.core.schemas import ERRORS, MAX_ID
+from server.core.deps import AdminUser, SessionDep, TokenFirstRoute
+from server.core.schemas import ERRORS, INVALID, MAX_ID, Timestamp
 
-router = APIRouter(prefix="/api/v1/audit", tags=["audit"])
+router = APIRouter(prefix="/api/v1/audit", tags=["audit"], route_class=TokenFirstRoute)
 
 
 class AuditOut(BaseModel):
@@ -41,14 +41,15 @@ def _out(e: AuditEntry) -> AuditOut:
                     address=e.address)
 
 
-@router.get("", response_model=list[AuditOut], responses=ERRORS)
+@router.get("", response_model=list[AuditOut], responses={**ERRORS, **INVALID})
 def read_audit(
     _: AdminUser, db: SessionDep,
     patient_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
     user_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
     action: Annotated[str | None, Query(max_length=64)] = None,
-    since: datetime | None = None,
-    until: datetime | None = None,
+    since: Annotated[Timestamp | None, Query(description="RFC 3339, e.g. 2025-01-31T14:00:00Z")]
+    = None,
+    until: Annotated[Timestamp | None, Query(description="RFC 3339, with its offset")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
 ) -> list[AuditOut]:

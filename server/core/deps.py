@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from typing import Annotated
+from collections.abc import Callable, Coroutine, Iterator
+from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, Response, status
+from fastapi.dependencies.models import Dependant
+from fastapi.routing import APIRoute
 from fastapi.security import OAuth2PasswordBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from server.core.config import Settings
 from server.core.security import decode_token
@@ -33,8 +36,8 @@ _UNAUTHORIZED = HTTPException(status.HTTP_401_UNAUTHORIZED, "not authenticated: 
                               headers={"WWW-Authenticate": "Bearer"})
 
 
-def get_current_user(db: SessionDep, settings: SettingsDep,
-                     token: Annotated[str | None, Depends(oauth2)]) -> User:
+def user_for(db: Session, settings: Settings, token: str | None) -> User:
+    """The active user a bearer token names (401 for none, a bad one, or an inactive user)."""
     if not token:
         raise _UNAUTHORIZED
     user_id = decode_token(token, settings.signing_key)
@@ -44,6 +47,37 @@ def get_current_user(db: SessionDep, settings: SettingsDep,
     if user is None or not user.is_active:
         raise _UNAUTHORIZED
     return user
+
+
+def get_current_user(db: SessionDep, settings: SettingsDep,
+                     token: Annotated[str | None, Depends(oauth2)]) -> User:
+    return user_for(db, settings, token)
+
+
+def _needs_user(dependant: Dependant) -> bool:
+    return any(d.call is get_current_user or _needs_user(d) for d in dependant.dependencies)
+
+
+class TokenFirstRoute(APIRoute):
+    """A route that checks the bearer token before the body is read, when it needs a user.
+
+    FastAPI parses the body before it resolves dependencies, so without this a request with no
+    (or a bad) token but a body that is not JSON would get 422/400 instead of 401."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        if not _needs_user(self.dependant):
+            return handler
+
+        def check(request: Request, token: str | None) -> None:
+            with request.app.state.sessions() as db:
+                user_for(db, request.app.state.settings, token)
+
+        async def token_first(request: Request) -> Response:
+            await run_in_threadpool(check, request, await oauth2(request))
+            return await handler(request)
+
+        return token_first
 
 
 CurrentUser = Annotated[User, Depends(get_current_user)]

@@ -5,18 +5,18 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated
 
-from pydantic import Field, StringConstraints
+from pydantic import StringConstraints
 
-from server.core.schemas import MAX_ID, Out, StrictIn
+from server.core.schemas import BodyId, Out, StrictIn, text
 
-Code = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64,
+Code = Annotated[str, StringConstraints(min_length=1, max_length=64,
                                         pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
-Notes = Annotated[str, Field(max_length=10_000)]
+Notes = text(10_000)
 
 
 class PatientCreate(StrictIn):
     code: Code
-    team_id: Annotated[int, Field(ge=1, le=MAX_ID)]
+    team_id: BodyId
     notes: Notes = ""
 
     model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
@@ -26,6 +26,9 @@ class PatientCreate(StrictIn):
 class PatientUpdate(StrictIn):
     code: Code | None = None
     notes: Notes | None = None
+
+    model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
+        {"notes": "Left arm, post-stroke, 9 months; tires after 20 minutes"}]}}
 
 
 class PatientOut(Out):

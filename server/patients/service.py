@@ -7,6 +7,7 @@ from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from server.audit.service import record
+from server.core.schemas import unknown_reference
 from server.patients.models import Patient
 from server.patients.schemas import PatientCreate, PatientUpdate
 from server.users.models import CareTeam, User
@@ -38,7 +39,8 @@ def create(db: Session, data: PatientCreate, actor: User | None, address: str = 
     team = db.get(CareTeam, data.team_id)
     if team is None or (actor is not None and actor.role != "admin"
                         and team.id not in team_ids(db, actor.id)):
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no care team {data.team_id}")
+        raise unknown_reference(("body", "team_id"), f"no care team {data.team_id}",
+                                data.team_id)
     _code_free(db, data.code)
     patient = Patient(code=data.code, team_id=team.id, notes=data.notes,
                       created_by=actor.id if actor else None)

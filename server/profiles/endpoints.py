@@ -10,8 +10,17 @@ from fastapi.responses import PlainTextResponse
 
 from core_fuzzy import formats
 from core_fuzzy.errors import FormatError
-from server.core.deps import CurrentUser, EditorUser, SessionDep, client_address
-from server.core.schemas import ERRORS, IdPath, Problem
+from server.core.deps import CurrentUser, EditorUser, SessionDep, TokenFirstRoute, client_address
+from server.core.schemas import (
+    BODY_ERRORS,
+    ERRORS,
+    INVALID,
+    IdPath,
+    Invalid,
+    Problem,
+    as_json,
+    naming,
+)
 from server.patients.schemas import PatientOut
 from server.patients.service import get_visible
 from server.profiles import service
@@ -26,18 +35,28 @@ from server.profiles.schemas import (
 )
 from sim_device.settings import TuningProfile
 
-router = APIRouter(prefix="/api/v1/patients/{patient_id}/profiles", tags=["profiles"])
+router = APIRouter(prefix="/api/v1/patients/{patient_id}/profiles", tags=["profiles"],
+                   route_class=TokenFirstRoute)
 
 VersionPath = Annotated[int, Path(ge=1, le=2_147_483_647)]
-SAVE_ERRORS = {**ERRORS,
+#: ``{version:int}`` in the paths: only digits are a version, so ``/profiles/active`` (PUT) is
+#: not also read as a version (GET) and a 405 lists the methods the path really has.
+SAVE_ERRORS = {**ERRORS, **BODY_ERRORS,
                409: {"model": Problem, "description": "base_version is not the latest"},
-               422: {"model": CheckFailed | Problem,
-                     "description": "invalid input, or the rule-base checks found errors"}}
+               422: {"model": Invalid | CheckFailed | Problem,
+                     "description": "invalid input (`detail` names each field), a file that "
+                                    "does not parse, or the rule-base checks found errors"}}
+READ_ERRORS = {**ERRORS, **INVALID}
+#: The export answers in plain text, its errors in JSON.
+EXPORT_ERRORS = as_json({**ERRORS, 422: {
+    "model": Invalid | Problem,
+    "description": "invalid input (`detail` names each field), or the controller cannot be "
+                   "written in that format"}})
 FILENAME = re.compile(r"^(f_Ed|f_Eo)\.(fis|fcl|fll)$")
 MEDIA = {"fis": "text/plain", "fcl": "text/plain", "fll": "text/plain"}
 
 
-@router.get("", response_model=list[ProfileSummary], responses=ERRORS)
+@router.get("", response_model=list[ProfileSummary], responses=READ_ERRORS)
 def list_versions(patient_id: IdPath, user: CurrentUser, db: SessionDep) -> list[ProfileSummary]:
     return service.list_versions(db, get_visible(db, user, patient_id))
 
@@ -53,14 +72,14 @@ def create_version(patient_id: IdPath, data: ProfileCreate, user: EditorUser, db
     return out
 
 
-@router.get("/{version}", response_model=ProfileOut, responses=ERRORS)
+@router.get("/{version:int}", response_model=ProfileOut, responses=READ_ERRORS)
 def read_version(patient_id: IdPath, version: VersionPath, user: CurrentUser,
                  db: SessionDep) -> ProfileOut:
     patient = get_visible(db, user, patient_id)
     return service.full(service.get_version(db, patient, version), patient)
 
 
-@router.get("/{version}/diff/{other}", response_model=DiffOut, responses=ERRORS)
+@router.get("/{version:int}/diff/{other}", response_model=DiffOut, responses=READ_ERRORS)
 def diff_versions(patient_id: IdPath, version: VersionPath, other: VersionPath,
                   user: CurrentUser, db: SessionDep) -> DiffOut:
     """What changed from ``version`` to ``other``, leaf by leaf."""
@@ -72,19 +91,23 @@ def diff_versions(patient_id: IdPath, version: VersionPath, other: VersionPath,
                                         b.model_dump(mode="json", by_alias=True)))
 
 
-@router.put("/active", response_model=PatientOut, responses=ERRORS)
+@router.put("/active", response_model=PatientOut,
+            responses={**ERRORS, **naming("version of the patient (version)")})
 def set_active(patient_id: IdPath, data: ActivateRequest, user: EditorUser, db: SessionDep,
                request: Request) -> PatientOut:
-    """Make a version the patient's active one."""
+    """Make a version the patient's active one (one it does not have: 422 on ``version``)."""
     patient = get_visible(db, user, patient_id)
     service.set_active(db, patient, data.version, data.reason, user, client_address(request))
     db.commit()
     return PatientOut.model_validate(patient)
 
 
-@router.get("/{version}/controllers/{filename}", response_class=PlainTextResponse,
-            responses={**ERRORS, 200: {"content": {"text/plain": {}},
-                                       "description": "the controller file"}})
+@router.get("/{version:int}/controllers/{filename}", response_class=PlainTextResponse,
+            responses={**EXPORT_ERRORS, 200: {
+                "content": {"text/plain": {}}, "description": "the controller file",
+                "headers": {"Content-Disposition": {
+                    "description": 'attachment; filename="<code>_v<version>_<filename>"',
+                    "schema": {"type": "string"}}}}})
 def export_controller(
         patient_id: IdPath, version: VersionPath, user: CurrentUser, db: SessionDep,
         filename: Annotated[str, Path(pattern=FILENAME.pattern,
@@ -110,6 +133,7 @@ def import_controller(patient_id: IdPath, data: ImportRequest, user: EditorUser,
                       db: SessionDep, request: Request) -> ProfileOut:
     """A new version whose ``controller`` is read from the file in ``content``."""
     patient = get_visible(db, user, patient_id)
+    service.require_latest(db, patient, data.base_version)  # 409 before anything else
     base = (TuningProfile.model_validate_json(
         service.get_version(db, patient, data.base_version).spec)
         if data.base_version is not None else TuningProfile())

@@ -5,15 +5,16 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field, StringConstraints
+from pydantic import BaseModel, Field
 
+from core_fuzzy import formats
 from core_fuzzy.findings import Finding
-from server.core.schemas import MAX_ID, Out, StrictIn
+from core_fuzzy.presets import f_Ed
+from server.core.schemas import BodyId, Out, StrictIn, trimmed
 from sim_device.settings import TuningProfile
 
-Version = Annotated[int, Field(ge=1, le=MAX_ID)]
-Reason = Annotated[str, StringConstraints(strip_whitespace=True, min_length=3,
-                                          max_length=2000)]
+Version = BodyId
+Reason = trimmed(3, 2000)
 
 
 class ProfileCreate(StrictIn):
@@ -33,6 +34,9 @@ class ActivateRequest(StrictIn):
     version: Version
     reason: Reason
 
+    model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
+        {"version": 1, "reason": "Back to the presets: version 2 made the arm jerky"}]}}
+
 
 class ImportRequest(StrictIn):
     """A controller file (MATLAB .fis, FCL, fuzzylite FLL) replacing one controller of the
@@ -43,6 +47,10 @@ class ImportRequest(StrictIn):
     controller: Literal["f_Ed", "f_Eo"]
     format: Literal["fis", "fcl", "fll"]
     content: Annotated[str, Field(min_length=1, max_length=1_000_000)]
+
+    model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
+        {"base_version": 2, "reason": "Tuned in MATLAB's Fuzzy Logic Designer",
+         "controller": "f_Ed", "format": "fis", "content": formats.dumps(f_Ed(), "fis")}]}}
 
 
 class FindingOut(BaseModel):

@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from core_fuzzy.checks import check
 from server.audit.service import record
+from server.core.schemas import unknown_reference
 from server.patients.models import Patient
 from server.profiles.models import ProfileVersion
 from server.profiles.schemas import Change, CheckFailed, FindingOut, ProfileOut, ProfileSummary
@@ -103,15 +104,21 @@ def _dump(profile: TuningProfile) -> Any:
     return profile.model_dump(mode="json", by_alias=True)
 
 
-def create_version(db: Session, patient: Patient, base_version: int | None, reason: str,
-                   profile: TuningProfile, actor: User | None, address: str = "",
-                   action: str = "profile.create") -> ProfileOut:
+def require_latest(db: Session, patient: Patient, base_version: int | None) -> int | None:
+    """The patient's latest version, when ``base_version`` is it (409 otherwise)."""
     latest = latest_version(db, patient.id)
     if base_version != latest:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
             f"base_version {base_version} is stale: the latest version of patient "
             f"{patient.id} is {latest}; reload it and apply your change again")
+    return latest
+
+
+def create_version(db: Session, patient: Patient, base_version: int | None, reason: str,
+                   profile: TuningProfile, actor: User | None, address: str = "",
+                   action: str = "profile.create") -> ProfileOut:
+    latest = require_latest(db, patient, base_version)
     found = findings(profile)
     errors = [f for f in found if f.severity == "error"]
     if errors:
@@ -144,7 +151,10 @@ def create_version(db: Session, patient: Patient, base_version: int | None, reas
 
 def set_active(db: Session, patient: Patient, version: int, reason: str, actor: User | None,
                address: str = "") -> None:
-    get_version(db, patient, version)
+    if db.scalar(select(ProfileVersion.id).where(ProfileVersion.patient_id == patient.id,
+                                                 ProfileVersion.version == version)) is None:
+        raise unknown_reference(("body", "version"),
+                                f"patient {patient.id} has no profile version {version}", version)
     old = patient.active_version
     patient.active_version = version
     record(db, action="profile.activate", actor_id=actor.id if actor else None,

@@ -9,8 +9,23 @@ from fastapi.security import OAuth2PasswordRequestForm
 from sqlalchemy import select
 
 from server.audit.service import record
-from server.core.deps import AdminUser, CurrentUser, SessionDep, SettingsDep, client_address
-from server.core.schemas import ERRORS, IdPath, Problem
+from server.core.deps import (
+    AdminUser,
+    CurrentUser,
+    SessionDep,
+    SettingsDep,
+    TokenFirstRoute,
+    client_address,
+)
+from server.core.schemas import (
+    BODY_ERRORS,
+    ERRORS,
+    INVALID,
+    IdPath,
+    Problem,
+    naming,
+    unknown_reference,
+)
 from server.core.security import DUMMY_HASH, create_token, verify_password
 from server.users import service
 from server.users.models import CareTeam, User
@@ -24,11 +39,12 @@ from server.users.schemas import (
     UserUpdate,
 )
 
-router = APIRouter(prefix="/api/v1")
+router = APIRouter(prefix="/api/v1", route_class=TokenFirstRoute)
 
 
 @router.post("/auth/login", response_model=Token, tags=["auth"],
-             responses={401: {"model": Problem, "description": "wrong email or password"},
+             responses={**BODY_ERRORS,
+                        401: {"model": Problem, "description": "wrong email or password"},
                         429: {"model": Problem, "description": "too many attempts"}})
 def login(request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()],
           db: SessionDep, settings: SettingsDep) -> Token:
@@ -36,9 +52,12 @@ def login(request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()
     limits = request.app.state.login_limits
     address = client_address(request)
     email = form.username.strip().lower()
+    # What the audit log keeps of a failed attempt: at most a column's worth, without NULs
+    # (PostgreSQL text cannot hold them) and as valid Unicode.
+    attempted = email[:254].replace("\x00", "\ufffd").encode("utf-8", "replace").decode()
     wait = max(limits.by_address.blocked(address), limits.by_account.blocked(email))
     if wait > 0:
-        record(db, action="auth.login_blocked", actor_id=None, actor_email=email[:254],
+        record(db, action="auth.login_blocked", actor_id=None, actor_email=attempted,
                address=address, reason="too many attempts")
         db.commit()
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
@@ -50,7 +69,7 @@ def login(request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()
     if not ok or user is None or not user.is_active:
         limits.by_account.hit(email)
         record(db, action="auth.login_failed", actor_id=user.id if user else None,
-               actor_email=email[:254], address=address,
+               actor_email=attempted, address=address,
                reason="inactive account" if ok and user is not None else "wrong credentials")
         db.commit()
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong email or password",
@@ -74,7 +93,8 @@ def list_users(_: AdminUser, db: SessionDep) -> list[UserOut]:
 
 
 @router.post("/users", response_model=UserOut, status_code=201, tags=["users"],
-             responses={**ERRORS, 409: {"model": Problem, "description": "email in use"}})
+             responses={**ERRORS, **BODY_ERRORS,
+                        409: {"model": Problem, "description": "email in use"}})
 def create_user(data: UserCreate, actor: AdminUser, db: SessionDep,
                 request: Request) -> UserOut:
     user = service.create_user(db, data, actor, client_address(request))
@@ -82,13 +102,15 @@ def create_user(data: UserCreate, actor: AdminUser, db: SessionDep,
     return service.user_out(db, user)
 
 
-@router.get("/users/{user_id}", response_model=UserOut, tags=["users"], responses=ERRORS)
+@router.get("/users/{user_id}", response_model=UserOut, tags=["users"],
+            responses={**ERRORS, **INVALID})
 def read_user(user_id: IdPath, _: AdminUser, db: SessionDep) -> UserOut:
     return service.user_out(db, service.get_user(db, user_id))
 
 
 @router.patch("/users/{user_id}", response_model=UserOut, tags=["users"],
-              responses={**ERRORS, 409: {"model": Problem, "description": "not allowed"}})
+              responses={**ERRORS, **BODY_ERRORS,
+                         409: {"model": Problem, "description": "not allowed"}})
 def update_user(user_id: IdPath, data: UserUpdate, actor: AdminUser, db: SessionDep,
                 request: Request) -> UserOut:
     user = service.update_user(db, service.get_user(db, user_id), data, actor,
@@ -106,7 +128,8 @@ def list_teams(user: CurrentUser, db: SessionDep) -> list[TeamOut]:
 
 
 @router.post("/care-teams", response_model=TeamOut, status_code=201, tags=["care teams"],
-             responses={**ERRORS, 409: {"model": Problem, "description": "name in use"}})
+             responses={**ERRORS, **BODY_ERRORS,
+                        409: {"model": Problem, "description": "name in use"}})
 def create_team(data: TeamCreate, actor: AdminUser, db: SessionDep,
                 request: Request) -> TeamOut:
     team = service.create_team(db, data.name, actor, client_address(request))
@@ -115,18 +138,20 @@ def create_team(data: TeamCreate, actor: AdminUser, db: SessionDep,
 
 
 @router.post("/care-teams/{team_id}/members", response_model=TeamOut, tags=["care teams"],
-             responses=ERRORS)
+             responses={**ERRORS, **naming("user (user_id)")})
 def add_member(team_id: IdPath, data: MemberAdd, actor: AdminUser, db: SessionDep,
                request: Request) -> TeamOut:
     team = service.get_team(db, team_id)
-    service.add_member(db, team, service.get_user(db, data.user_id), actor,
-                       client_address(request))
+    user = db.get(User, data.user_id)
+    if user is None:
+        raise unknown_reference(("body", "user_id"), f"no user {data.user_id}", data.user_id)
+    service.add_member(db, team, user, actor, client_address(request))
     db.commit()
     return service.team_out(db, team)
 
 
 @router.delete("/care-teams/{team_id}/members/{user_id}", response_model=TeamOut,
-               tags=["care teams"], responses=ERRORS)
+               tags=["care teams"], responses={**ERRORS, **INVALID})
 def remove_member(team_id: IdPath, user_id: IdPath, actor: AdminUser, db: SessionDep,
                   request: Request) -> TeamOut:
     team = service.get_team(db, team_id)

@@ -7,14 +7,18 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StringConstraints
 
-from server.core.schemas import MAX_ID, Out, StrictIn
+from server.core.schemas import BodyId, Out, StrictIn, text, trimmed
 from server.core.security import MIN_PASSWORD_LENGTH
 
 Role = Literal["admin", "clinician", "viewer"]
-Email = Annotated[str, StringConstraints(strip_whitespace=True, to_lower=True, max_length=254,
-                                         pattern=r"^[^@\s]+@[^@\s]+\.[^@\s]+$")]
+#: Not stripped (surrounding spaces are refused, not removed); stored in lower case. The
+#: character class spells out the spaces and controls so every regex dialect agrees.
+_ADDR = r"[^@\s\x00-\x20\x7f-\xa0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]"
+Email = Annotated[str, StringConstraints(to_lower=True, max_length=254,
+                                         pattern=rf"^{_ADDR}+@{_ADDR}+\.{_ADDR}+$")]
+FullName = text(200)
 Password = Annotated[str, Field(min_length=MIN_PASSWORD_LENGTH, max_length=256)]
-UserId = Annotated[int, Field(ge=1, le=MAX_ID)]
+TeamName = trimmed(1, 120)
 
 
 class Token(Out):
@@ -24,7 +28,7 @@ class Token(Out):
 
 class UserCreate(StrictIn):
     email: Email
-    full_name: Annotated[str, Field(max_length=200)] = ""
+    full_name: FullName = ""
     role: Role
     password: Password
 
@@ -34,10 +38,13 @@ class UserCreate(StrictIn):
 
 
 class UserUpdate(StrictIn):
-    full_name: Annotated[str, Field(max_length=200)] | None = None
+    full_name: FullName | None = None
     role: Role | None = None
     is_active: bool | None = None
     password: Password | None = None
+
+    model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
+        {"full_name": "Sam Lee-Park", "role": "viewer"}, {"is_active": False}]}}
 
 
 class UserOut(Out):
@@ -51,15 +58,16 @@ class UserOut(Out):
 
 
 class TeamCreate(StrictIn):
-    name: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1,
-                                           max_length=120)]
+    name: TeamName
 
     model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [
         {"name": "Upper-limb clinic"}]}}
 
 
 class MemberAdd(StrictIn):
-    user_id: UserId
+    user_id: BodyId
+
+    model_config = StrictIn.model_config | {"json_schema_extra": {"examples": [{"user_id": 2}]}}
 
 
 class TeamOut(Out):
