@@ -1,0 +1,270 @@
+"""Schemathesis over the whole OpenAPI spec of the server, with every check it has.
+
+In process (ASGI, no network), three runs:
+
+* every operation as an admin (bearer token on every call), with path ids and body ids often
+  mapped onto rows that exist, and schema-valid profiles and controller files often replaced by
+  ones that pass the cross-field checks, so the code behind authentication, validation and the
+  404s runs too (the last test asserts that every operation answered 2xx at least once); after
+  every refused request (4xx; login aside, a failed login is audited by design) the database
+  must be exactly as it was;
+* every operation without a token, and again with a forged one: everything but ``/healthz``,
+  ``/readyz`` and the login answers 401 (405 to a method the path does not have, 404 to a path
+  no route has), as the spec documents, and changes nothing;
+* a stateful run along the links schemathesis infers (create a patient, then read, patch, save
+  a version...), each sequence on a freshly restored database.
+
+All built-in checks are on in every phase (examples, coverage, fuzzing, stateful):
+``not_a_server_error``, ``status_code_conformance``, ``content_type_conformance``,
+``response_headers_conformance``, ``response_schema_conformance``, ``negative_data_rejection``,
+``positive_data_acceptance``, ``use_after_free``, ``ensure_resource_availability``,
+``missing_required_header``, ``ignored_auth``, ``object_level_authorization``,
+``unsupported_method``, ``allow_header_conformance``. The one adjustment, per operation, is
+SEMANTIC_422 below.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from contextlib import closing
+from pathlib import Path
+from typing import Any
+
+import hypothesis
+import pytest
+import schemathesis
+from hypothesis import strategies as st
+from schemathesis.core.parameters import ParameterLocation
+from schemathesis.generation.meta import TestPhase
+from seed_server import Seeded, db_fingerprint, seed, server
+from sqlalchemy import func, select
+from sqlalchemy.engine import Engine
+
+from core_fuzzy import formats
+from core_fuzzy.presets import f_Ed, f_Eo
+from server.core.schemas import MAX_ID
+from server.profiles.models import ProfileVersion
+from sim_device.settings import DeviceSettings, TuningProfile
+
+#: Bounded and repeatable by default; EXOTUNE_SCHEMATHESIS_SEED=<n> (and _EXAMPLES=<n>) explore
+#: further from another seed.
+MAX_EXAMPLES = int(os.environ.get("EXOTUNE_SCHEMATHESIS_EXAMPLES", "30"))
+SEED = int(os.environ.get("EXOTUNE_SCHEMATHESIS_SEED", "0"))
+UNPROTECTED = {"/healthz", "/readyz", "/api/v1/auth/login"}
+
+# Why 422 is a documented answer to schema-valid data on some operations: what JSON Schema
+# cannot say. A profile's cross-field rules (triangle feet ordered, term and input names
+# unique, each controller with two inputs, gain_floor below gain_ceiling, rules naming existing
+# terms, the rule-base checks) and the syntax of an imported .fis/.fcl/.fll file; and that a
+# team_id, user_id or version in a body names a row that exists (the URL's resource exists, so
+# that is a 422 naming the field, not a 404). Data that matches the schema can still be refused
+# there with a 422 that says why; positive_data_acceptance keeps running on these operations,
+# and only also accepts that documented 422.
+ALSO_422 = ["2xx", "3xx", "401", "403", "404", "409", "422", "429", "5xx"]
+SEMANTIC_422 = [
+    ("POST", r"^/api/v1/patients/\{patient_id\}/profiles(/import)?$"),
+    ("POST", r"^/api/v1/patients$"),
+    ("POST", r"^/api/v1/care-teams/\{team_id\}/members$"),
+    ("PUT", r"^/api/v1/patients/\{patient_id\}/profiles/active$"),
+]
+
+
+def _config() -> schemathesis.Config:
+    every_check = {name: {"enabled": True} for name in (
+        "not_a_server_error", "status_code_conformance", "content_type_conformance",
+        "response_headers_conformance", "response_schema_conformance",
+        "negative_data_rejection", "positive_data_acceptance", "use_after_free",
+        "ensure_resource_availability", "missing_required_header", "ignored_auth",
+        "object_level_authorization", "unsupported_method", "allow_header_conformance")}
+    return schemathesis.Config.from_dict({
+        "seed": SEED or 20_240_611,
+        "generation": {"max-examples": MAX_EXAMPLES, "deterministic": not SEED,
+                       "database": "none"},
+        "phases": {"examples": {"enabled": True}, "coverage": {"enabled": True},
+                   "fuzzing": {"enabled": True}, "stateful": {"enabled": True,
+                                                               "max-steps": 20}},
+        "checks": every_check,
+        "operations": [
+            {"include-method": method, "include-path-regex": path,
+             "checks": {"positive_data_acceptance": {"expected-statuses": ALSO_422}}}
+            for method, path in SEMANTIC_422],
+    })
+
+
+def _latest(seeded: Seeded) -> int:
+    with seeded.app.state.sessions() as db:
+        return db.scalar(select(func.max(ProfileVersion.version)).where(
+            ProfileVersion.patient_id == seeded.patient_id)) or 1
+
+
+def _is_id(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= MAX_ID
+
+
+def _attach_hooks(schema: schemathesis.BaseSchema, seeded: Seeded) -> None:
+    """Often replace valid ids with ones that exist, and schema-valid profiles and controller
+    files with ones that also pass the cross-field checks; only in parts generated as valid,
+    so negative cases stay negative. What is drawn never depends on the database (Hypothesis
+    replays draws); only the base_version put in is read from it."""
+    path_pools = {"patient_id": (seeded.patient_id,), "user_id": seeded.user_ids,
+                  "team_id": seeded.team_ids, "version": seeded.versions,
+                  "other": seeded.versions}
+
+    often = st.integers(0, 3).map(bool)  # three times in four
+
+    @st.composite
+    def mapped(draw: st.DrawFn, case: schemathesis.Case) -> schemathesis.Case:
+        meta = case.meta
+        if meta is None or meta.phase.name is TestPhase.STATEFUL:  # links bring the ids there
+            return case
+        if case.path_parameters and not meta.is_negative_at(ParameterLocation.PATH):
+            params = dict(case.path_parameters)
+            for name, pool in path_pools.items():
+                if _is_id(params.get(name)) and draw(often):
+                    params[name] = draw(st.sampled_from(pool))
+            case.path_parameters = params
+        body = case.body
+        if isinstance(body, dict) and not meta.is_negative_at(ParameterLocation.BODY):
+            body = dict(body)
+            if _is_id(body.get("team_id")) and draw(st.booleans()):
+                body["team_id"] = draw(st.sampled_from(seeded.team_ids))
+            if _is_id(body.get("user_id")) and draw(st.booleans()):
+                body["user_id"] = draw(st.sampled_from(seeded.user_ids))
+            if _is_id(body.get("version")) and draw(st.booleans()):
+                body["version"] = draw(st.sampled_from(seeded.versions))
+            if "base_version" in body and (body["base_version"] is None
+                                           or _is_id(body["base_version"])) and draw(often):
+                body["base_version"] = _latest(seeded)
+            if "username" in body and "password" in body and draw(st.integers(0, 2)) == 0:
+                body["username"], body["password"] = seeded.login
+            if "spec" in body and draw(st.booleans()):
+                gain = draw(st.floats(0.2, 20.0, allow_nan=False))
+                body["spec"] = TuningProfile(device=DeviceSettings(gain_bicep=gain)).model_dump(
+                    mode="json", by_alias=True)
+            if body.get("format") in ("fis", "fcl", "fll") and draw(often):
+                preset = f_Ed() if body.get("controller") == "f_Ed" else f_Eo()
+                body["content"] = formats.dumps(preset, body["format"])
+            case.body = body
+        return case
+
+    @schema.hook("flatmap_case")
+    def _existing_rows(context: schemathesis.HookContext,
+                       case: schemathesis.Case) -> st.SearchStrategy[schemathesis.Case]:
+        return mapped(case)
+
+
+def _load(seeded: Seeded) -> schemathesis.BaseSchema:
+    schema = schemathesis.openapi.from_asgi("/openapi.json", seeded.app, config=_config())
+    _attach_hooks(schema, seeded)
+    return schema
+
+
+# Loaded at import: schemathesis' fixture-based lazy loading reads a pytest internal
+# (Node._nodeid) that pytest 9 no longer has.
+admin_schema = _load(server())
+anonymous_schema = _load(server())
+
+
+# The fixtures live here, not in a conftest.py: without __init__.py files every conftest.py is
+# the module "conftest", and a second one would shadow tests/conftest.py, which
+# tests/test_checks.py imports helpers from.
+
+
+@pytest.fixture(scope="module")
+def seeded() -> Seeded:
+    return server()
+
+
+@pytest.fixture(scope="module")
+def fingerprint() -> Callable[[Engine], str]:
+    return db_fingerprint
+
+
+#: Status codes the admin pass saw, per operation (checked by the last test).
+SEEN: dict[str, Counter[int]] = defaultdict(Counter)
+
+
+@admin_schema.parametrize()
+def test_api_as_admin(case: schemathesis.Case, seeded: Seeded,
+                      fingerprint: Callable[[Engine], str]) -> None:
+    before = fingerprint(seeded.engine)
+    response = case.call_and_validate(headers=seeded.auth)
+    SEEN[case.operation.label][response.status_code] += 1
+    if response.status_code >= 400 and case.operation.path != "/api/v1/auth/login":
+        assert fingerprint(seeded.engine) == before, (
+            f"{case.operation.label} answered {response.status_code} but changed the database")
+
+
+@anonymous_schema.parametrize()
+def test_api_without_token(case: schemathesis.Case, seeded: Seeded,
+                           fingerprint: Callable[[Engine], str]) -> None:
+    before = fingerprint(seeded.engine)
+    response = case.call_and_validate()
+    assert fingerprint(seeded.engine) == before or case.operation.path == "/api/v1/auth/login"
+    if case.operation.path in UNPROTECTED:
+        return
+    if case.method.upper() != case.operation.method.upper():  # an unsupported-method probe
+        assert response.status_code == 405
+    elif response.status_code == 404 and response.json() == {"detail": "Not Found"}:
+        # No route has this path: {version:int} takes digits only, like any unknown URL.
+        assert not str((case.path_parameters or {}).get("version", "")).isdigit()
+    else:  # whatever the body, even one that is not JSON: the token is checked first
+        assert response.status_code == 401, (
+            f"{case.operation.label} without a token answered {response.status_code}")
+        assert response.headers.get("www-authenticate") == ["Bearer"]
+        forged = case.call(headers={"Authorization": f"Bearer {seeded.token[:-4]}AAAA"})
+        assert forged.status_code == 401, (
+            f"{case.operation.label} with a forged token answered {forged.status_code}")
+        assert fingerprint(seeded.engine) == before
+
+
+def test_stateful(tmp_path: Path) -> None:
+    """Sequences of calls along the links schemathesis infers (create, then read, patch...),
+    on a server of their own that every sequence starts afresh: the same seeded database and
+    no login attempts, so that Hypothesis, replaying a sequence, meets the same answers."""
+    own = seed(tmp_path / "stateful.db")
+    pristine = sqlite3.connect(":memory:")
+    with closing(sqlite3.connect(tmp_path / "stateful.db")) as live:
+        live.backup(pristine)
+    schema = _load(own)
+
+    class Admin(schema.as_state_machine()):  # type: ignore[misc]
+        def setup(self) -> None:
+            own.engine.dispose()
+            with closing(sqlite3.connect(tmp_path / "stateful.db")) as live:
+                pristine.backup(live)
+            for window in (own.app.state.login_limits.by_account,
+                           own.app.state.login_limits.by_address):
+                window._events.clear()
+
+        def before_call(self, case: schemathesis.Case) -> None:
+            # Schemathesis infers the link GET /audit -> /patients/{patient_id} from the audit
+            # entries' patient_id, which is null for entries about no patient, and then sends
+            # /patients/None as "valid" data. No id is no link: use the seeded patient's.
+            if case.path_parameters and case.path_parameters.get("patient_id", 0) is None:
+                case.path_parameters = {**case.path_parameters, "patient_id": own.patient_id}
+
+        def get_call_kwargs(self, case: schemathesis.Case) -> dict[str, Any]:
+            return {**super().get_call_kwargs(case), "headers": own.auth}
+
+
+    try:
+        Admin.run(settings=hypothesis.settings(max_examples=25, stateful_step_count=10,
+                                               deadline=None, derandomize=True, database=None))
+    finally:
+        own.engine.dispose()
+        pristine.close()
+
+
+def test_admin_pass_reached_the_handlers() -> None:
+    """Every operation answered 2xx at least once as admin: the ids and bodies the hooks map
+    onto existing rows get past validation, authentication and the 404s."""
+    if not SEEN:
+        pytest.skip("the admin pass did not run")
+    print("\n".join(f"{label}: {dict(sorted(codes.items()))}" for label, codes in SEEN.items()))
+    missing = [label for label, codes in SEEN.items()
+               if not any(200 <= code < 300 for code in codes)]
+    assert not missing, f"never a 2xx: {missing}"
