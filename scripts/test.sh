@@ -1,8 +1,17 @@
 #!/usr/bin/env bash
-# Set up and run the whole test suite: lint, then pytest. Fails when no test ran.
+# Set up and run the whole test suite: PostgreSQL (as root: installed and started from
+# Debian's packages), the venv with test tools, lint, then pytest. Fails when no test ran.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh test
+if [ -z "${EXOTUNE_TEST_POSTGRES_URL:-}" ]; then
+    if [ "$(id -u)" -eq 0 ]; then
+        EXOTUNE_TEST_POSTGRES_URL="$(bash scripts/ci_postgres.sh)"
+        export EXOTUNE_TEST_POSTGRES_URL
+    else
+        echo "not root and EXOTUNE_TEST_POSTGRES_URL unset: PostgreSQL tests will be skipped" >&2
+    fi
+fi
 .venv/bin/ruff check .
 set +e
 .venv/bin/python -m pytest "$@"

@@ -108,6 +108,7 @@ def cmd_db_current(args: argparse.Namespace) -> int:
 
 
 def cmd_user_create(args: argparse.Namespace) -> int:
+    from fastapi import HTTPException
     from sqlalchemy import select
 
     from server.core.db import make_engine, make_sessionmaker
@@ -134,7 +135,10 @@ def cmd_user_create(args: argparse.Namespace) -> int:
     if settings.embedded:
         upgrade(engine)
     with make_sessionmaker(engine)() as db:
-        user = service.create_user(db, data, actor=None)
+        try:
+            user = service.create_user(db, data, actor=None)
+        except HTTPException as exc:
+            raise ValueError(str(exc.detail)) from None
         if args.team:
             team = db.scalar(select(CareTeam).where(CareTeam.name == args.team))
             if team is None:

@@ -38,7 +38,10 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _secret_policy(self) -> Settings:
-        key = self.secret_key.get_secret_value() if self.secret_key else None
+        key = self.secret_key.get_secret_value() if self.secret_key is not None else None
+        if key is not None and not key.strip():
+            raise ValueError("EXOTUNE_SECRET_KEY is set but empty: unset it (the embedded "
+                             "default then generates its own) or give a real secret")
         if key is not None and self.environment != "development" and (
                 key.lower() in WEAK_SECRETS or len(key) < MIN_SECRET_LENGTH):
             raise ValueError(

@@ -13,7 +13,8 @@ from server.core.db import Base, UTCDateTime, utcnow
 class ProfileVersion(Base):
     __tablename__ = "profile_versions"
     # The unique pair is what turns two concurrent saves on one base into one 409.
-    __table_args__ = (UniqueConstraint("patient_id", "version", name="patient_version"),)
+    __table_args__ = (UniqueConstraint("patient_id", "version",
+                                       name="uq_profile_versions_patient_version"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     patient_id: Mapped[int] = mapped_column(ForeignKey("patients.id"), index=True)

@@ -69,10 +69,6 @@ def test_the_migrations_match_the_models_but_for_one_constraint_name(engine_at) 
         ("add_constraint", ("patient_id", "version"))}, diffs
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: ProfileVersion's UniqueConstraint is named "
-                   "'patient_version' in server/profiles/models.py (an explicit name bypasses "
-                   "the uq naming convention) but 'uq_profile_versions_patient_version' in "
-                   "migration 0002; autogenerate would drop and re-add it")
 def test_the_migrations_match_the_models_exactly(engine_at) -> None:
     assert _model_differences(engine_at("head")) == []
 

@@ -79,10 +79,6 @@ def test_the_embedded_default_migrates_itself_and_is_ready(tmp_path, monkeypatch
         app.state.engine.dispose()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: EXOTUNE_SECRET_KEY='' (e.g. an unset variable in "
-                   "a compose file) passes the policy (an empty SecretStr is falsy) and "
-                   "becomes the signing key; every login is then a 500 (PyJWT refuses an "
-                   "empty HMAC key)")
 def test_an_empty_secret_is_refused_or_ignored(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("EXOTUNE_DATA_DIR", str(tmp_path / "data"))
     monkeypatch.setenv("EXOTUNE_SECRET_KEY", "")

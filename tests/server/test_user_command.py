@@ -89,9 +89,6 @@ def test_user_create_refuses_an_unknown_role(env, app) -> None:
     assert counts(app.state.engine)["users"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: `exotune user create` with an email already in "
-                   "use lets service.create_user's fastapi.HTTPException(409) escape "
-                   "(cli.run catches only ValueError & co.): a traceback, exit status 1")
 def test_user_create_refuses_an_existing_email_with_a_message(env, app, world,
                                                               capsys) -> None:
     before = counts(app.state.engine)
