@@ -57,9 +57,9 @@ def start_server(url: str, data_dir: str) -> tuple[subprocess.Popen[bytes], str]
            "EXOTUNE_LOGIN_MAX_ATTEMPTS_PER_ADDRESS": "100000"}
     subprocess.run([sys.executable, "-m", "server.cli", "db", "upgrade"], env=env, check=True,
                    cwd=ROOT, capture_output=True)
+    log = open(Path(data_dir) / "server.log", "wb")  # noqa: SIM115 - lives with the process
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--port", str(port)],
-                            env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -108,9 +108,16 @@ async def run_phase(base: str, headers: dict[str, str], rate: float, n: int,
             if delay > 0:
                 await asyncio.sleep(delay)
             method, url, body, done = make_request(k)
-            r = await client.request(method, url, json=body)
+            r = None
+            for _attempt in range(2):  # a keep-alive connection the server just closed
+                try:
+                    r = await client.request(method, url, json=body)
+                    break
+                except httpx.TransportError:
+                    continue
             latencies.append(time.perf_counter() - scheduled)
-            codes[r.status_code] = codes.get(r.status_code, 0) + 1
+            code = r.status_code if r is not None else 0
+            codes[code] = codes.get(code, 0) + 1
             if done is not None:
                 done(r)
 
@@ -144,8 +151,8 @@ def bench_backend(name: str, url: str, rate: float, seconds: float) -> list[list
                     body = {"base_version": latest[pid], "reason": f"bench save {k}",
                             "spec": body_spec}
 
-                    def done(r: httpx.Response) -> None:
-                        if r.status_code == 201:
+                    def done(r: httpx.Response | None) -> None:
+                        if r is not None and r.status_code == 201:
                             latest[pid] = r.json()["version"]
                         free.append(pid)
 
@@ -175,6 +182,9 @@ def bench_backend(name: str, url: str, rate: float, seconds: float) -> list[list
                              " ".join(f"{k}:{v}" for k, v in sorted(codes.items())),
                              f"<= {target:.0f} ms: {ok}"])
             return rows
+        except Exception:
+            print((Path(data_dir) / "server.log").read_text()[-3000:], file=sys.stderr)
+            raise
         finally:
             proc.terminate()
             try:

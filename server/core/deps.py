@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, Response, status
@@ -10,7 +10,6 @@ from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import OAuth2PasswordBearer
 from sqlalchemy.orm import Session
-from starlette.concurrency import run_in_threadpool
 
 from server.core.config import Settings
 from server.core.security import decode_token
@@ -19,11 +18,16 @@ from server.users.models import User
 oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/login", auto_error=False)
 
 
-def get_settings(request: Request) -> Settings:
+# Dependencies are async on purpose: FastAPI runs each sync dependency in the thread pool, and
+# those hand-offs (a dozen per request) cost more than the work. None of them waits long: a
+# session connects lazily, and the user lookup is one primary-key read.
+
+
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Iterator[Session]:
+async def get_db(request: Request) -> AsyncIterator[Session]:
     with request.app.state.sessions() as session:
         yield session
 
@@ -49,8 +53,8 @@ def user_for(db: Session, settings: Settings, token: str | None) -> User:
     return user
 
 
-def get_current_user(db: SessionDep, settings: SettingsDep,
-                     token: Annotated[str | None, Depends(oauth2)]) -> User:
+async def get_current_user(db: SessionDep, settings: SettingsDep,
+                           token: Annotated[str | None, Depends(oauth2)]) -> User:
     return user_for(db, settings, token)
 
 
@@ -74,7 +78,7 @@ class TokenFirstRoute(APIRoute):
                 user_for(db, request.app.state.settings, token)
 
         async def token_first(request: Request) -> Response:
-            await run_in_threadpool(check, request, await oauth2(request))
+            check(request, await oauth2(request))
             return await handler(request)
 
         return token_first
@@ -83,10 +87,10 @@ class TokenFirstRoute(APIRoute):
 CurrentUser = Annotated[User, Depends(get_current_user)]
 
 
-def require_roles(*roles: str) -> Callable[[User], User]:
+def require_roles(*roles: str) -> Callable[[User], Coroutine[Any, Any, User]]:
     """A dependency that admits only users with one of ``roles`` (403 otherwise)."""
 
-    def check(user: CurrentUser) -> User:
+    async def check(user: CurrentUser) -> User:
         if user.role not in roles:
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 f"this needs the role {' or '.join(roles)}; you are {user.role}")
