@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, Response, status
@@ -18,16 +18,17 @@ from server.users.models import User
 oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/login", auto_error=False)
 
 
-# Dependencies are async on purpose: FastAPI runs each sync dependency in the thread pool, and
-# those hand-offs (a dozen per request) cost more than the work. None of them waits long: a
-# session connects lazily, and the user lookup is one primary-key read.
+# Dependencies that touch no database are async: FastAPI runs each sync dependency in the
+# thread pool, and those hand-offs cost more than their work. Those that use a connection stay
+# sync: on the event loop, waiting for a pooled connection that only the loop can give back
+# (when a request's session closes) would deadlock under load.
 
 
 async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-async def get_db(request: Request) -> AsyncIterator[Session]:
+def get_db(request: Request) -> Iterator[Session]:
     with request.app.state.sessions() as session:
         yield session
 
@@ -53,8 +54,8 @@ def user_for(db: Session, settings: Settings, token: str | None) -> User:
     return user
 
 
-async def get_current_user(db: SessionDep, settings: SettingsDep,
-                           token: Annotated[str | None, Depends(oauth2)]) -> User:
+def get_current_user(db: SessionDep, settings: SettingsDep,
+                     token: Annotated[str | None, Depends(oauth2)]) -> User:
     return user_for(db, settings, token)
 
 
@@ -73,12 +74,12 @@ class TokenFirstRoute(APIRoute):
         if not _needs_user(self.dependant):
             return handler
 
-        def check(request: Request, token: str | None) -> None:
-            with request.app.state.sessions() as db:
-                user_for(db, request.app.state.settings, token)
-
         async def token_first(request: Request) -> Response:
-            check(request, await oauth2(request))
+            # Signature and expiry only (no database here, see above); the user itself is
+            # looked up by get_current_user.
+            token = await oauth2(request)
+            if not token or decode_token(token, request.app.state.settings.signing_key) is None:
+                raise _UNAUTHORIZED
             return await handler(request)
 
         return token_first
