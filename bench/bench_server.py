@@ -93,7 +93,7 @@ def seed(base: str, n_patients: int) -> tuple[dict[str, str], list[int], dict]:
 
 
 async def run_phase(base: str, headers: dict[str, str], rate: float, n: int,
-                    make_request) -> tuple[np.ndarray, dict[int, int]]:  # noqa: ANN001
+                    make_request) -> tuple[np.ndarray, dict[int, int]]:
     latencies: list[float] = []
     codes: dict[int, int] = {}
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
@@ -139,12 +139,12 @@ def bench_backend(name: str, url: str, rate: float, seconds: float) -> list[list
             latest = dict.fromkeys(ids, 1)
             free = list(ids)
 
-            def get(k: int):  # noqa: ANN202
+            def get(k: int):
                 pid = rng.choice(ids)
                 return "GET", f"/api/v1/patients/{pid}/profiles/1", None, None
 
-            def save_with(change):  # noqa: ANN001, ANN202
-                def make(k: int):  # noqa: ANN202
+            def save_with(change):
+                def make(k: int):
                     # A patient with no save in flight, so base_version is the latest.
                     pid = free.pop(0) if free else rng.choice(ids)
                     body_spec = change(json.loads(json.dumps(spec)), k)
