@@ -38,8 +38,8 @@ def engine_at(empty_db_url):
         engine.dispose()
 
 
-def test_head_is_the_second_revision() -> None:
-    assert head() == "0002"
+def test_head_is_the_third_revision() -> None:
+    assert head() == "0003"
 
 
 def test_an_empty_database_upgrades_to_head(engine_at) -> None:
@@ -79,13 +79,15 @@ def test_the_insert_only_triggers_exist_after_upgrade(engine_at) -> None:
         if engine.dialect.name == "sqlite":
             names = set(conn.execute(text(
                 "SELECT name FROM sqlite_master WHERE type = 'trigger'")).scalars())
-            assert names >= {"audit_log_no_update", "audit_log_no_delete",
-                             "profile_versions_no_update", "profile_versions_no_delete"}
+            assert names >= {f"{t}_no_{e}" for t in (
+                "audit_log", "profile_versions", "recording_chunks", "session_events")
+                for e in ("update", "delete")}
         else:
             rows = set(conn.execute(text(
                 "SELECT c.relname FROM pg_trigger t JOIN pg_class c ON c.oid = t.tgrelid "
                 "WHERE NOT t.tgisinternal AND t.tgenabled = 'O'")).scalars())
-            assert rows >= {"audit_log", "profile_versions"}
+            assert rows >= {"audit_log", "profile_versions", "recording_chunks",
+                            "session_events"}
 
 
 def _fill_0001(engine) -> dict[str, int]:

@@ -1,0 +1,1 @@
+"""Devices a session drives: one interface, a simulated device and a live device over LSL."""

@@ -1,0 +1,1 @@
+"""The paper protocol as a background job: progress, tables and figure."""

@@ -1,0 +1,1 @@
+"""Real-time device sessions: the manager, the REST and WebSocket endpoints."""
