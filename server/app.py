@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,16 +25,25 @@ from server.core.config import Settings
 from server.core.db import make_engine, make_sessionmaker
 from server.core.migrate import is_current, upgrade
 from server.core.ratelimit import SlidingWindow
+from server.experiments.endpoints import recover as recover_experiments
+from server.experiments.endpoints import router as experiments_router
+from server.experiments.runner import ExperimentRunner
 from server.patients.endpoints import router as patients_router
 from server.profiles.endpoints import router as profiles_router
 from server.profiles.service import CheckError
+from server.sessions.endpoints import devices_router
+from server.sessions.endpoints import router as sessions_router
+from server.sessions.manager import SessionManager
 from server.users.endpoints import router as users_router
+
+log = logging.getLogger(__name__)
 
 MAX_BODY = 2 * 1024 * 1024
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 DESCRIPTION = """\
-Clinicians, patients, versioned tuning profiles and the audit log of exotune.
+Clinicians, patients, versioned tuning profiles, real-time device sessions with their
+recordings, and the audit log of exotune.
 
 Log in with `POST /api/v1/auth/login` (form fields `username` = email, `password`) and send
 the token as `Authorization: Bearer <token>`. A clinician sees only the patients of their care
@@ -96,15 +109,37 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     engine = make_engine(settings.url)
     if migrate if migrate is not None else settings.embedded:
         upgrade(engine)
-    app = FastAPI(title="exotune", version="0.1.0", description=DESCRIPTION)
+    sessions = make_sessionmaker(engine)
+    manager = SessionManager(sessions)
+
+    experiments = ExperimentRunner(settings.url)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        try:
+            manager.recover()
+            recover_experiments(sessions)
+        except Exception:  # an unreachable database: /readyz says so, the API still starts
+            log.exception("could not mark interrupted sessions and experiments")
+        yield
+        manager.shutdown()
+        experiments.shutdown()
+        with contextlib.suppress(Exception):
+            recover_experiments(sessions)
+
+    app = FastAPI(title="exotune", version="0.1.0", description=DESCRIPTION,
+                  lifespan=lifespan)
     app.state.settings = settings
     app.state.engine = engine
-    app.state.sessions = make_sessionmaker(engine)
+    app.state.sessions = sessions
+    app.state.session_manager = manager
+    app.state.experiments = experiments
     app.state.login_limits = LoginLimits(
         SlidingWindow(settings.login_max_failures_per_account, settings.login_window_s),
         SlidingWindow(settings.login_max_attempts_per_address, 60.0))
     app.add_middleware(BodyLimit)
-    for router in (users_router, patients_router, profiles_router, audit_router):
+    for router in (users_router, patients_router, profiles_router, audit_router,
+                   sessions_router, devices_router, experiments_router):
         app.include_router(router)
 
     @app.exception_handler(StarletteHTTPException)

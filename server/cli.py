@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 from core_fuzzy import cli as fuzzy_cli
 from server import commands as server_cli
+from server.devices import commands as device_cli
 from sim_device import cli as sim_cli
 
 
@@ -19,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     fuzzy_cli.register(sub)
     sim_cli.register(sub)
     server_cli.register(sub)
+    device_cli.register(sub)
     return parser
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,6 +64,14 @@ FRAME_NUMERIC = ("t", "theta_deg", "theta_target_deg", "omega_dps", "emg_raw_b",
 _FRAME_COLS = [M.CHANNELS.index(name) for name in FRAME_NUMERIC]
 
 
+def frame_status(mode: str, moving: float, faults: Sequence[str] = (),
+                 calibrating: bool = False) -> str:
+    """The frame's ``status``: fault, calibrating, standby, flexing, extending or holding."""
+    return ("fault" if faults else "calibrating" if calibrating else
+            "standby" if mode == "standby" else
+            "flexing" if moving > 0 else "extending" if moving < 0 else "holding")
+
+
 def telemetry_frame(row: np.ndarray, mode: str, movement_type: str,
                     faults: tuple[str, ...] = ()) -> dict[str, object]:
     """DESIGN.md's telemetry frame for one model row."""
@@ -74,8 +82,7 @@ def telemetry_frame(row: np.ndarray, mode: str, movement_type: str,
     moving = row[M.C_MOV]
     frame["mode"] = mode
     frame["movement_type"] = movement_type
-    frame["status"] = ("fault" if faults else "standby" if mode == "standby" else
-                       "flexing" if moving > 0 else "extending" if moving < 0 else "holding")
+    frame["status"] = frame_status(mode, float(moving), faults)
     frame["faults"] = list(faults)
     return frame
 

@@ -36,7 +36,7 @@ from server.core.ratelimit import SlidingWindow
 
 PG_ENV = "EXOTUNE_TEST_POSTGRES_URL"
 #: Tables whose rows the database itself refuses to update or delete.
-PROTECTED = ("audit_log", "profile_versions")
+PROTECTED = ("audit_log", "profile_versions", "recording_chunks", "session_events")
 PG_URL = os.environ.get(PG_ENV, "").strip()
 BACKENDS = [
     "sqlite",
@@ -234,13 +234,17 @@ def make_app(db_url: str) -> Iterator[Callable[..., Any]]:
 
     yield make
     for app in apps:
+        app.state.session_manager.shutdown()
         app.state.engine.dispose()
 
 
 @pytest.fixture
-def app(backend: str, db_url: str, shared: Shared) -> Any:
-    """The app on this test's database (shared by the tests of one backend)."""
-    return shared.app(backend, db_url)
+def app(backend: str, db_url: str, shared: Shared) -> Iterator[Any]:
+    """The app on this test's database (shared by the tests of one backend); the sessions a
+    test leaves running end with it."""
+    app = shared.app(backend, db_url)
+    yield app
+    app.state.session_manager.shutdown()
 
 
 @pytest.fixture

@@ -38,7 +38,7 @@ PASSWORD = "correct horse battery staple"
 SECRET = "s" * 20 + "-test-signing-key-" + "k" * 10
 #: Every table the application owns, children after parents.
 TABLES = ("users", "care_teams", "care_team_members", "patients", "profile_versions",
-          "audit_log")
+          "audit_log", "device_sessions", "recording_chunks", "session_events", "experiments")
 API = "/api/v1"
 
 
@@ -156,12 +156,13 @@ def login(client: Any, email: str, password: str = PASSWORD) -> Any:
 
 
 def snapshot(engine: Engine) -> dict[str, list[tuple[Any, ...]]]:
-    """Every row of every table (alembic_version included), in primary-key order."""
+    """Every row of every table (alembic_version included), in primary-key order; but the
+    recording chunks, which a running session adds every second whatever else happens."""
     out = {}
     names = set(inspect(engine).get_table_names())
     with engine.connect() as conn:
         for table in (*TABLES, "alembic_version"):
-            if table not in names:
+            if table not in names or table == "recording_chunks":
                 continue
             rows = conn.execute(text(f"SELECT * FROM {table}")).all()
             out[table] = sorted((tuple(r) for r in rows), key=repr)

@@ -5,6 +5,7 @@ so a new route without a row here fails test_every_route_is_in_the_matrix."""
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +42,42 @@ class Route:
     ok: int  # the status of a successful call
     build: Callable[[World, int], Request]  # (world, patient id) -> the request
     scoped: bool = False  # about one patient: outside one's care teams it does not exist
+    #: the id a 404 names, when it is not the patient's (a session's)
+    named: Callable[[World, int], int] | None = None
+    #: the state its patients' sessions must be in: None (no session), "running", "standby"
+    session: str | None = None
+
+
+#: patient id -> the id of a live session of that patient (started by the fixture below)
+LIVE: dict[int, int] = {}
+
+
+def _sid(w: World, pid: int) -> int:
+    return LIVE.get(pid, GHOST)
+
+
+def _session_route(access: str, ok: int, method_path: str, state: str = "running",
+                   **kwargs: Any) -> Route:
+    return Route(access, ok, lambda w, p: (f"{S}/{_sid(w, p)}{method_path}", kwargs), True,
+                 named=_sid, session=state)
+
+
+#: patient id -> the id of a finished experiment of that patient (inserted by the fixture)
+DONE: dict[int, int] = {}
+
+
+def _eid(w: World, pid: int) -> int:
+    return DONE.get(pid, GHOST)
+
+
+def _experiment_route(path: str) -> Route:
+    return Route("any", 200, lambda w, p: (f"{E}/{_eid(w, p)}{path}", {}), True, named=_eid,
+                 session="experiment")
+
+
+def _start(w: World, pid: int) -> Request:
+    return S, {"json": {"patient_id": pid, "device": {"kind": "sim", "task": "push"},
+                        "tuner": False}}
 
 
 def _profile(w: World, pid: int) -> Request:
@@ -65,6 +102,8 @@ def _team_of(w: World, pid: int) -> int:
 #: An id no row has.
 GHOST = 9999
 P = f"{API}/patients"
+S = f"{API}/sessions"
+E = f"{API}/experiments"
 ROUTES: dict[tuple[str, str], Route] = {
     ("GET", f"{API}/auth/me"): Route("any", 200, lambda w, p: (f"{API}/auth/me", {})),
     ("GET", f"{API}/users"): Route("admin", 200, lambda w, p: (f"{API}/users", {})),
@@ -104,12 +143,87 @@ ROUTES: dict[tuple[str, str], Route] = {
         "any", 200, lambda w, p: (f"{P}/{p}/profiles/1/controllers/f_Ed.fis", {}), True),
     ("POST", f"{P}/{{patient_id}}/profiles/import"): Route("editor", 201, _import, True),
     ("GET", f"{API}/audit"): Route("admin", 200, lambda w, p: (f"{API}/audit", {})),
+    # scoped through the patient in the body: another team's is "no patient"
+    ("POST", S): Route("editor", 201, _start, True),
+    ("GET", S): Route("any", 200, lambda w, p: (S, {})),
+    ("GET", f"{S}/{{session_id}}"): _session_route("any", 200, ""),
+    ("POST", f"{S}/{{session_id}}/stop"): _session_route("editor", 200, "/stop"),
+    # anyone who sees a session may e-stop it: safety before roles
+    ("POST", f"{S}/{{session_id}}/estop"): _session_route("any", 200, "/estop"),
+    ("POST", f"{S}/{{session_id}}/resume"): _session_route("editor", 200, "/resume",
+                                                           "standby"),
+    ("PATCH", f"{S}/{{session_id}}/settings"): _session_route(
+        "editor", 200, "/settings", json={"gain_bicep": 11.0, "reason": "matrix"}),
+    ("POST", f"{S}/{{session_id}}/markers"): _session_route(
+        "editor", 201, "/markers", json={"label": "matrix"}),
+    ("POST", f"{S}/{{session_id}}/calibrate"): _session_route("editor", 202, "/calibrate"),
+    ("GET", f"{S}/{{session_id}}/recording.csv"): _session_route("any", 200, "/recording.csv",
+                                                                  "recorded"),
+    ("GET", f"{S}/{{session_id}}/recording.edf"): _session_route("any", 200, "/recording.edf",
+                                                                  "recorded"),
+    ("GET", f"{API}/devices"): Route("editor", 200, lambda w, p: (f"{API}/devices", {
+        "params": {"timeout": 0.2}})),
+    ("POST", E): Route("editor", 202, lambda w, p: (E, {"json": {"patient_id": p}}), True),
+    ("GET", E): Route("any", 200, lambda w, p: (E, {})),
+    ("GET", f"{E}/{{experiment_id}}"): _experiment_route(""),
+    ("GET", f"{E}/{{experiment_id}}/figure.png"): _experiment_route("/figure.png"),
 }
 GUARDED = sorted(ROUTES)
 #: The roles that may not call a route, by its access.
 DENIED = {"any": (), "editor": ("view_a",), "admin": ("clin_a", "view_a")}
 #: The team-A member with the least rights who may call it.
 ALLOWED = {"any": "view_a", "editor": "clin_a", "admin": "admin"}
+
+
+@pytest.fixture(autouse=True)
+def _sessions(request: pytest.FixtureRequest) -> Any:
+    """For a session route, one live session per patient in the state the route needs,
+    started before the test takes its snapshot of the database."""
+    LIVE.clear()
+    DONE.clear()
+    callspec = getattr(request.node, "callspec", None)
+    key = callspec.params.get("key") if callspec else None
+    route = ROUTES.get(key) if key else None
+    if route is None or route.session is None:
+        yield
+        return
+    app = request.getfixturevalue("app")
+    world: World = request.getfixturevalue("world")
+    if route.session == "experiment":
+        from server.experiments.models import Experiment
+
+        with app.state.sessions() as db:
+            for pid in (world.patient_a, world.patient_b):
+                row = Experiment(patient_id=pid, profile_version=1, patients=0, seed=0,
+                                 status="done", progress=1.0, error="", result="{}",
+                                 figure=b"\x89PNG\r\n\x1a\n")
+                db.add(row)
+                db.flush()
+                DONE[pid] = row.id
+            db.commit()
+        yield
+        DONE.clear()
+        return
+    from server.sessions.schemas import SessionStart
+
+    mgr = app.state.session_manager
+    with app.state.sessions() as db:
+        from server.sessions.models import DeviceSession
+        from server.users.models import User
+
+        admin = db.get(User, world.admin.id)
+        for pid in (world.patient_a, world.patient_b):
+            row = mgr.start(db, admin, SessionStart.model_validate(_start(world, pid)[1][
+                "json"]), "")
+            LIVE[pid] = row.id
+            if route.session == "standby":
+                mgr.get(row.id).estop(admin.id)
+        if route.session == "recorded":  # a finished session with a few seconds recorded
+            time.sleep(1.2)
+            for pid in (world.patient_a, world.patient_b):
+                mgr.stop(db, db.get(DeviceSession, LIVE[pid]), admin, "")
+    yield
+    LIVE.clear()
 
 
 def ids(key: tuple[str, str]) -> str:
@@ -204,9 +318,12 @@ def test_patient_of_another_care_team_is_404(client, world, engine, key) -> None
         if key == ("POST", P):  # the team in the body is not theirs
             assert is_missing_reference(r, "team_id"), (who, r.text)
             real = str(world.team_a)
+        elif key in (("POST", S), ("POST", E)):  # the patient in the body is not theirs
+            assert is_missing_reference(r, "patient_id"), (who, r.text)
+            real = str(world.patient_a)
         else:
             assert r.status_code == 404, (who, r.text)
-            real = str(world.patient_a)
+            real = str((route.named or (lambda w, p: p))(world, world.patient_a))
         assert world.code_a not in r.text and "patient of team A" not in r.text
         # exactly what an id nobody has gets
         ghost = call(client, key, world, h, patient=GHOST)

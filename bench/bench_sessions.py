@@ -1,0 +1,186 @@
+"""Session benchmark: 8 simulated sessions at 1 kHz and 10 telemetry subscribers against one
+real `exotune serve` on 127.0.0.1, for a fixed time.
+
+Reports the device loops' late chunks (> 5 ms after their deadline), the latency from the
+device loop publishing a frame to a WebSocket client receiving it, the recording writers' CPU
+per session, and the server process's total CPU. Bounded: it runs --seconds and stops.
+
+    .venv/bin/python bench/bench_sessions.py [--sessions 8] [--subscribers 10] [--seconds 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+import numpy as np
+import websockets
+
+ROOT = Path(__file__).resolve().parents[1]
+ADMIN = "bench-admin@exotune.local"
+PASSWORD = "bench-password-0123456789"
+API = "/api/v1"
+TASKS = ("vertical", "horizontal", "push")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(data_dir: str, port: int) -> subprocess.Popen[bytes]:
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")},
+           "EXOTUNE_DATA_DIR": data_dir, "EXOTUNE_ADMIN_EMAIL": ADMIN,
+           "EXOTUNE_ADMIN_PASSWORD": PASSWORD, "EXOTUNE_PORT": str(port)}
+    log = open(Path(data_dir) / "server.log", "wb")  # noqa: SIM115 - lives with the process
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host",
+                             "127.0.0.1", "--port", str(port)], env=env, cwd=ROOT,
+                            stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise SystemExit((Path(data_dir) / "server.log").read_text())
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("the server did not start within 120 s")
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def subscriber(url: str, seconds: float, latencies: list[float],
+                     counts: list[int]) -> None:
+    n = 0
+    async with websockets.connect(url, max_size=2**20) as ws:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.01, end - time.monotonic()))
+            except TimeoutError:
+                break
+            now = time.time()
+            frame = json.loads(msg)
+            if "wall_time" in frame:
+                latencies.append((now - frame["wall_time"]) * 1e3)
+                n += 1
+    counts.append(n)
+
+
+async def run(args: argparse.Namespace) -> dict[str, object]:
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory() as data:
+        proc = start_server(data, port)
+        try:
+            async with httpx.AsyncClient(base_url=base, timeout=30) as http:
+                token = (await http.post(f"{API}/auth/login", data={
+                    "username": ADMIN, "password": PASSWORD})).json()["access_token"]
+                h = {"Authorization": f"Bearer {token}"}
+                patient = (await http.get(f"{API}/patients", headers=h)).json()[0]["id"]
+                ids = []
+                for i in range(args.sessions):
+                    r = await http.post(f"{API}/sessions", headers=h, json={
+                        "patient_id": patient, "tuner": True, "device": {
+                            "kind": "sim", "task": TASKS[i % 3], "scenario": "normal",
+                            "virtual_patient_seed": i + 1}})
+                    r.raise_for_status()
+                    ids.append(r.json()["id"])
+                await asyncio.sleep(1.0)  # let every loop settle before measuring
+                before = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
+                    "timing"] for s in ids}
+                cpu0, t0 = cpu_seconds(proc.pid), time.monotonic()
+                latencies: list[float] = []
+                counts: list[int] = []
+                await asyncio.gather(*(subscriber(
+                    f"ws://127.0.0.1:{port}{API}/sessions/{ids[k % len(ids)]}/telemetry"
+                    f"?rate={args.rate}&token={token}", args.seconds, latencies, counts)
+                    for k in range(args.subscribers)))
+                elapsed = time.monotonic() - t0
+                cpu = cpu_seconds(proc.pid) - cpu0
+                after = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
+                    "timing"] for s in ids}
+                for s in ids:
+                    await http.post(f"{API}/sessions/{s}/stop", headers=h)
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    chunks = sum(after[s]["chunks"] - before[s]["chunks"] for s in ids)
+    late = sum(after[s]["late"] - before[s]["late"] for s in ids)
+    rec = [(after[s]["recording_cpu_s"] - before[s]["recording_cpu_s"]) / elapsed * 100
+           for s in ids]
+    loop = [(after[s]["loop_busy_s"] - before[s]["loop_busy_s"]) / elapsed * 100 for s in ids]
+    lat = np.array(latencies)
+    return {
+        "sessions": args.sessions, "subscribers": args.subscribers, "rate_hz": args.rate,
+        "seconds": round(elapsed, 1), "chunks": chunks, "late_chunks": late,
+        "late_share_pct": 100 * late / max(1, chunks),
+        "max_late_ms": max(after[s]["max_late_ms"] for s in ids),
+        "frames_per_subscriber_per_s": float(np.mean(counts)) / elapsed,
+        "latency_ms": {q: float(np.percentile(lat, q)) for q in (50, 95, 99)},
+        "latency_max_ms": float(lat.max()),
+        "recording_cpu_pct_of_core_per_session": {"mean": float(np.mean(rec)),
+                                                  "max": float(np.max(rec))},
+        "loop_busy_pct_of_core_per_session": float(np.mean(loop)),
+        "server_cpu_pct_of_one_core": 100 * cpu / elapsed,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--subscribers", type=int, default=10)
+    ap.add_argument("--rate", type=float, default=50.0)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    args = ap.parse_args()
+    if not (1 <= args.sessions <= 64 and 0 <= args.subscribers <= 200
+            and 1 <= args.seconds <= 600):
+        raise SystemExit("--sessions 1..64, --subscribers 0..200, --seconds 1..600")
+    res = asyncio.run(run(args))
+    lat = res["latency_ms"]
+    rec = res["recording_cpu_pct_of_core_per_session"]
+    print(f"# bench_sessions {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, "
+          f"{os.cpu_count()} CPUs, Python {platform.python_version()}")
+    print(f"{res['sessions']} sessions x 1 kHz, {res['subscribers']} subscribers at "
+          f"{res['rate_hz']:g} Hz, {res['seconds']} s\n")
+    print("| measurement | value | target |")
+    print("|---|---|---|")
+    ok = lambda c: "met" if c else "NOT MET"  # noqa: E731
+    print(f"| device-loop chunks later than 5 ms | {res['late_chunks']} of {res['chunks']} "
+          f"({res['late_share_pct']:.3f} %), worst {res['max_late_ms']:.1f} ms | < 0.1 %: "
+          f"{ok(res['late_share_pct'] < 0.1)} |")
+    print(f"| telemetry latency device -> WebSocket client | p50 {lat[50]:.1f} ms, p95 "
+          f"{lat[95]:.1f} ms, p99 {lat[99]:.1f} ms | p95 <= 20 ms: {ok(lat[95] <= 20)} |")
+    print(f"| frames per subscriber per second | {res['frames_per_subscriber_per_s']:.1f} | "
+          f"{res['rate_hz']:g} asked |")
+    print(f"| recording CPU per session | mean {rec['mean']:.2f} %, max {rec['max']:.2f} % of "
+          f"one core | <= 2 %: {ok(rec['max'] <= 2)} |")
+    print(f"| device loop busy per session | {res['loop_busy_pct_of_core_per_session']:.2f} % "
+          f"of one core (wall time working) | |")
+    print(f"| server process CPU | {res['server_cpu_pct_of_one_core']:.0f} % of one core | |")
+    print("\n" + json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
