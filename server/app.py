@@ -110,7 +110,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     if migrate if migrate is not None else settings.embedded:
         upgrade(engine)
     sessions = make_sessionmaker(engine)
-    manager = SessionManager(sessions)
+    manager = SessionManager(sessions, max_sessions=settings.max_sessions)
 
     experiments = ExperimentRunner(settings.url)
 

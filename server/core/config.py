@@ -35,6 +35,10 @@ class Settings(BaseSettings):
     login_max_failures_per_account: int = Field(default=5, ge=1)
     login_max_attempts_per_address: int = Field(default=30, ge=1)
     login_window_s: float = Field(default=900.0, gt=0)
+    #: live device sessions one server runs at once (each is a 1 kHz loop on this machine)
+    max_sessions: int = Field(default=16, ge=1, le=256)
+    #: experiment jobs waiting or running at once
+    max_experiments: int = Field(default=8, ge=1, le=1000)
 
     @model_validator(mode="after")
     def _secret_policy(self) -> Settings:

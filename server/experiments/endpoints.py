@@ -7,12 +7,21 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import Response
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 
 from server.audit.service import record
 from server.core.db import utcnow
 from server.core.deps import CurrentUser, EditorUser, SessionDep, TokenFirstRoute, client_address
-from server.core.schemas import ERRORS, INVALID, MAX_ID, IdPath, as_json, naming, unknown_reference
+from server.core.schemas import (
+    ERRORS,
+    INVALID,
+    MAX_ID,
+    IdPath,
+    Problem,
+    as_json,
+    naming,
+    unknown_reference,
+)
 from server.experiments.models import Experiment
 from server.experiments.schemas import ExperimentCreate, ExperimentOut
 from server.patients.models import Patient
@@ -47,7 +56,8 @@ def _visible(db: SessionDep, user: User, experiment_id: int) -> Experiment:
 
 
 @router.post("", response_model=ExperimentOut, status_code=202,
-             responses={**ERRORS, **naming("patient or profile version")})
+             responses={**ERRORS, **naming("patient or profile version"), 409: {
+                 "model": Problem, "description": "too many experiments waiting"}})
 def start_experiment(data: ExperimentCreate, user: EditorUser, db: SessionDep,
                      request: Request) -> ExperimentOut:
     """Queue the protocol; follow ``progress`` with GET until ``status`` is done."""
@@ -63,6 +73,14 @@ def start_experiment(data: ExperimentCreate, user: EditorUser, db: SessionDep,
         raise unknown_reference(("body", "profile_version"),
                                 f"patient {patient.id} has no profile version {version}",
                                 version)
+    waiting = db.scalar(select(func.count()).select_from(Experiment).where(
+        Experiment.status.in_(("queued", "running"))))
+    limit = request.app.state.settings.max_experiments
+    if waiting >= limit:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"{waiting} experiments are waiting or running, the most this "
+                            "server queues (EXOTUNE_MAX_EXPERIMENTS): try again when one is "
+                            "done")
     row = Experiment(patient_id=patient.id, profile_version=version, patients=data.patients,
                      seed=data.seed, status="queued", progress=0.0, created_by=user.id,
                      error="")

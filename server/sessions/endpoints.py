@@ -108,7 +108,8 @@ def _audit(db: SessionDep, row: DeviceSession, user: User, action: str, request:
 
 
 @router.post("", response_model=SessionOut, status_code=201, responses={
-    **ERRORS, **naming("patient, profile version or device")})
+    **ERRORS, **naming("patient, profile version or device"), 409: {
+        "model": Problem, "description": "the server runs as many sessions as it may"}})
 def start_session(data: SessionStart, user: EditorUser, db: SessionDep,
                   request: Request) -> SessionOut:
     """Start a session: the device loop runs at its rate in the background from now on."""

@@ -65,7 +65,8 @@ class SessionManager:
 
     def __init__(self, sessions: sessionmaker[Session],
                  device_factory: DeviceFactory = default_device_factory,
-                 watchdog: WatchdogLimits | None = None) -> None:
+                 watchdog: WatchdogLimits | None = None, max_sessions: int = 16) -> None:
+        self.max_sessions = max_sessions
         # A device loop waking for its deadline waits for the interpreter lock; by default a
         # busy thread keeps it up to 5 ms, the whole lateness budget of a chunk.
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
@@ -120,6 +121,10 @@ class SessionManager:
 
     def start(self, db: Session, user: User, req: SessionStart, address: str) -> DeviceSession:
         patient = _patient_for_body(db, user, req.patient_id)
+        if len(self.all()) >= self.max_sessions:
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                f"{self.max_sessions} sessions are running, the most this "
+                                "server runs at once (EXOTUNE_MAX_SESSIONS): stop one first")
         version = req.profile_version or patient.active_version
         if version is None:
             raise unknown_reference(("body", "profile_version"),

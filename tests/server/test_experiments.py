@@ -81,3 +81,15 @@ def test_jobs_a_dead_process_left_read_interrupted(make_app, world, engine) -> N
         job = c.get(f"{E}/1", headers=world.clin_a.headers).json()
     assert job["status"] == "interrupted" and "stopped" in job["error"]
     assert job["finished_at"] is not None
+
+
+def test_the_queue_is_bounded(client, world, engine, app) -> None:
+    limit = app.state.settings.max_experiments
+    with engine.begin() as conn:
+        for _ in range(limit):
+            conn.execute(Experiment.__table__.insert().values(
+                patient_id=world.patient_a, profile_version=1, patients=0, seed=0,
+                status="queued", progress=0.0, error="", created_at=datetime.now(UTC)))
+    r = client.post(E, headers=world.clin_a.headers, json={"patient_id": world.patient_a})
+    assert r.status_code == 409 and "EXOTUNE_MAX_EXPERIMENTS" in r.json()["detail"]
+    assert len(client.get(E, headers=world.admin.headers).json()) == limit

@@ -506,3 +506,19 @@ def test_a_recording_the_database_refuses_is_reported_and_the_session_runs_on(
                               "DROP TRIGGER refuse_chunks ON recording_chunks"))
             if backend != "sqlite":
                 conn.execute(text("DROP FUNCTION refuse_chunks()"))
+
+
+def test_the_server_runs_at_most_max_sessions(client, world, app) -> None:
+    mgr = app.state.session_manager
+    saved = mgr.max_sessions
+    mgr.max_sessions = 2
+    try:
+        a, b = start(client, world, tuner=False), start(client, world, tuner=False)
+        r = client.post(S, headers=world.clin_a.headers, json=sim_request(world))
+        assert r.status_code == 409 and "EXOTUNE_MAX_SESSIONS" in r.json()["detail"]
+        client.post(f"{S}/{a['id']}/stop", headers=world.clin_a.headers)
+        c = start(client, world, tuner=False)
+        for s in (b, c):
+            client.post(f"{S}/{s['id']}/stop", headers=world.clin_a.headers)
+    finally:
+        mgr.max_sessions = saved
