@@ -378,8 +378,9 @@ async def telemetry(ws: WebSocket, session_id: int) -> None:
             now = time.monotonic()
             if now < next_due:
                 continue
-            # Send the newest frame; a reader that cannot keep up skips the older ones.
-            next_due = max(next_due + period, now - period)
+            # Send the newest frame; a reader that cannot keep up skips the older ones. On a
+            # steady schedule, unless more than a period behind (the start, a slow reader).
+            next_due = now + period if now - next_due > period else next_due + period
             try:
                 await ws.send_text(items[-1].text)
             except (WebSocketDisconnect, RuntimeError):

@@ -370,11 +370,12 @@ def test_telemetry_needs_a_token_and_a_visible_session(client, world) -> None:
     # the header works too, and the rate is per connection
     with client.websocket_connect(f"{url}?rate=10", headers=world.view_a.headers) as ws:
         t0 = time.monotonic()
-        n = 0
+        ts = []
         while time.monotonic() - t0 < 1.0:
-            json.loads(ws.receive_text())
-            n += 1
-    assert 8 <= n <= 13, n
+            ts.append(json.loads(ws.receive_text())["t"])
+    assert 8 <= len(ts) <= 12, ts
+    # evenly spaced from the first frame on (device time: 10 ms chunks)
+    assert min(b - a for a, b in itertools.pairwise(ts)) >= 0.09 - 1e-9, ts
     client.post(f"{S}/{s['id']}/stop", headers=world.clin_a.headers)
 
 
