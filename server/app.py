@@ -110,7 +110,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     if migrate if migrate is not None else settings.embedded:
         upgrade(engine)
     sessions = make_sessionmaker(engine)
-    manager = SessionManager(sessions, max_sessions=settings.max_sessions)
+    manager = SessionManager(sessions, max_sessions=settings.max_sessions,
+                             rt_priority=settings.session_rt_priority)
 
     experiments = ExperimentRunner(settings.url)
 

@@ -37,6 +37,8 @@ class Settings(BaseSettings):
     login_window_s: float = Field(default=900.0, gt=0)
     #: live device sessions one server runs at once (each is a 1 kHz loop on this machine)
     max_sessions: int = Field(default=16, ge=1, le=256)
+    #: SCHED_RR priority of the device loops where the process may set it (0: never)
+    session_rt_priority: int = Field(default=10, ge=0, le=99)
     #: experiment jobs waiting or running at once
     max_experiments: int = Field(default=8, ge=1, le=1000)
 

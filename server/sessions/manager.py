@@ -7,6 +7,7 @@ server starts again (its recording holds every completed second)."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import sys
@@ -65,8 +66,10 @@ class SessionManager:
 
     def __init__(self, sessions: sessionmaker[Session],
                  device_factory: DeviceFactory = default_device_factory,
-                 watchdog: WatchdogLimits | None = None, max_sessions: int = 16) -> None:
+                 watchdog: WatchdogLimits | None = None, max_sessions: int = 16,
+                 rt_priority: int = 0) -> None:
         self.max_sessions = max_sessions
+        self.rt_priority = rt_priority
         # A device loop waking for its deadline waits for the interpreter lock; by default a
         # busy thread keeps it up to 5 ms, the whole lateness budget of a chunk.
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
@@ -83,7 +86,11 @@ class SessionManager:
     # --- start-up and shut-down --------------------------------------------------------------
 
     def recover(self) -> int:
-        """Mark sessions another process left live as interrupted; how many there were."""
+        """Mark sessions another process left live as interrupted; how many there were.
+        Called at start-up, before any session runs: the moment for a full collection."""
+        if not self.all():
+            gc.collect()
+            gc.freeze()
         with self._lock:
             mine = list(self._live)
         with self._db() as db:
@@ -181,7 +188,12 @@ class SessionManager:
             tuner_period_s=profile.tuner.period_s, thresholds=thresholds,
             gains=(profile.device.gain_bicep, profile.device.gain_tricep),
             ranges=sensor_ranges(device), watchdog=self.watchdog,
-            on_change=self._changed_callback(session_row.id, patient.id))
+            on_change=self._changed_callback(session_row.id, patient.id),
+            rt_priority=self.rt_priority)
+        # A full collection of the imported world (numpy, numba, SQLAlchemy: ~300k objects)
+        # holds the interpreter lock for 50-100 ms, ten device chunks. Objects alive now
+        # stay alive; out of the collector's sight, a later full collection is short.
+        gc.freeze()
         with self._lock:
             self._live[session_row.id] = live
         live.recorder.event("start", 0.0, {"profile_version": version,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -36,6 +37,20 @@ LATE_S = 0.005
 #: Behind by more than this (a stalled process, a calibration), the loop starts afresh from
 #: now instead of bursting to catch up.
 RESYNC_S = 0.200
+
+
+def _realtime(priority: int) -> bool:
+    """Put the calling thread (Linux: the scheduler sees each thread) under SCHED_RR at
+    ``priority``, when allowed; True if it is. A loop that sleeps 97 % of its period then
+    wakes on time even when other processes keep both cores busy; the kernel's real-time
+    throttling still leaves them 5 % of every second."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+    except (OSError, PermissionError):
+        return False  # not permitted (no CAP_SYS_NICE): the loop runs at normal priority
+    return True
 
 
 class Recorder(Protocol):
@@ -102,7 +117,7 @@ class LiveSession:
                  gains: tuple[float, float] = (10.0, 10.0),
                  ranges: Mapping[str, tuple[float, float]] | None = None,
                  watchdog: WatchdogLimits | None = None,
-                 on_change: ChangeCallback | None = None) -> None:
+                 on_change: ChangeCallback | None = None, rt_priority: int = 0) -> None:
         self.id = session_id
         self.device = device
         self.recorder = recorder
@@ -130,6 +145,8 @@ class LiveSession:
         self._last_row: np.ndarray | None = None
         self._t = 0.0
         self.timing = Timing()
+        self.rt_priority = rt_priority
+        self.realtime = False
         #: set when the recording lost data or cannot be written (the session runs on)
         self.recording_error: str | None = None
         self.end_reason = ""
@@ -268,6 +285,7 @@ class LiveSession:
 
     def _run(self) -> None:
         n = max(1, round(CHUNK_S * self.device.rate_hz))
+        self.realtime = _realtime(self.rt_priority)
         deadline = time.monotonic()
         try:
             self._set_device_mode("standby" if self._standby_reason else self._run_mode)
@@ -462,7 +480,7 @@ class LiveSession:
             timing=self._timing(), recording_error=self.recording_error)
 
     def _timing(self) -> dict[str, float]:
-        out = {"chunks": self.timing.chunks, "late": self.timing.late,
+        out = {"realtime": self.realtime, "chunks": self.timing.chunks, "late": self.timing.late,
                "resyncs": self.timing.resyncs, "max_late_ms": round(self.timing.max_late_ms, 3),
                "loop_busy_s": round(self.timing.busy_s, 6)}
         stats = getattr(self.recorder, "stats", None)
