@@ -1,1 +1,5 @@
-"""clinic_ui: the viser clinician dashboard (issue 6; empty for now)."""
+"""clinic_ui: the viser clinician dashboard behind exotune's login (the only viser importer)."""
+
+from clinic_ui.mount import mount
+
+__all__ = ["mount"]

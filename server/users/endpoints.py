@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi import APIRouter, Depends, Request
 from fastapi.security import OAuth2PasswordRequestForm
 from sqlalchemy import select
 
-from server.audit.service import record
 from server.core.deps import (
     AdminUser,
     CurrentUser,
@@ -26,7 +25,7 @@ from server.core.schemas import (
     naming,
     unknown_reference,
 )
-from server.core.security import DUMMY_HASH, create_token, verify_password
+from server.core.security import create_token
 from server.users import service
 from server.users.models import CareTeam, User
 from server.users.schemas import (
@@ -49,34 +48,8 @@ router = APIRouter(prefix="/api/v1", route_class=TokenFirstRoute)
 def login(request: Request, form: Annotated[OAuth2PasswordRequestForm, Depends()],
           db: SessionDep, settings: SettingsDep) -> Token:
     """Exchange email (``username``) and password for a bearer token."""
-    limits = request.app.state.login_limits
-    address = client_address(request)
-    email = form.username.strip().lower()
-    # What the audit log keeps of a failed attempt: at most a column's worth, without NULs
-    # (PostgreSQL text cannot hold them) and as valid Unicode.
-    attempted = email[:254].replace("\x00", "\ufffd").encode("utf-8", "replace").decode()
-    wait = max(limits.by_address.blocked(address), limits.by_account.blocked(email))
-    if wait > 0:
-        record(db, action="auth.login_blocked", actor_id=None, actor_email=attempted,
-               address=address, reason="too many attempts")
-        db.commit()
-        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
-                            f"too many login attempts; try again in {int(wait) + 1} s",
-                            headers={"Retry-After": str(int(wait) + 1)})
-    limits.by_address.hit(address)
-    user = service.by_email(db, email) if len(email) <= 254 else None
-    ok = verify_password(user.password_hash if user else DUMMY_HASH, form.password)
-    if not ok or user is None or not user.is_active:
-        limits.by_account.hit(email)
-        record(db, action="auth.login_failed", actor_id=user.id if user else None,
-               actor_email=attempted, address=address,
-               reason="inactive account" if ok and user is not None else "wrong credentials")
-        db.commit()
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong email or password",
-                            headers={"WWW-Authenticate": "Bearer"})
-    limits.by_account.reset(email)
-    record(db, action="auth.login", actor_id=user.id, actor_email=user.email, address=address)
-    db.commit()
+    user = service.authenticate(db, request.app.state.login_limits, form.username,
+                                form.password, client_address(request))
     return Token(access_token=create_token(user.id, settings.signing_key,
                                            settings.token_minutes))
 

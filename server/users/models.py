@@ -10,6 +10,8 @@ from sqlalchemy.orm import Mapped, mapped_column
 from server.core.db import Base, UTCDateTime, utcnow
 
 ROLES = ("admin", "clinician", "viewer")
+#: The roles that may change clinical data (patients, profiles); viewers only read.
+EDITOR_ROLES = ("admin", "clinician")
 
 
 class User(Base):

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Protocol
+
 from fastapi import HTTPException, status
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.audit.service import record
-from server.core.security import hash_password
+from server.core.ratelimit import SlidingWindow
+from server.core.security import DUMMY_HASH, hash_password, verify_password
 from server.users.models import CareTeam, CareTeamMember, User
 from server.users.schemas import TeamOut, UserCreate, UserOut, UserUpdate
 
@@ -26,6 +29,49 @@ def user_out(db: Session, user: User) -> UserOut:
 
 def by_email(db: Session, email: str) -> User | None:
     return db.scalar(select(User).where(User.email == email.strip().lower()))
+
+
+class LoginLimits(Protocol):
+    """The app's login counters (``app.state.login_limits``)."""
+
+    by_account: SlidingWindow
+    by_address: SlidingWindow
+
+
+def authenticate(db: Session, limits: LoginLimits, email: str, password: str, address: str,
+                 channel: str = "") -> User:
+    """The active user with this email and password, for every way in (API token, dashboard
+    cookie): rate limits per account and address, the audit entry of each attempt, the same
+    cost for an unknown email as for a wrong password. Raises 429 or 401 (after committing
+    the audit entry); ``channel`` becomes the entry's target (empty for the API)."""
+    email = email.strip().lower()
+    # What the audit log keeps of a failed attempt: at most a column's worth, without NULs
+    # (PostgreSQL text cannot hold them) and as valid Unicode.
+    attempted = email[:254].replace("\x00", "\ufffd").encode("utf-8", "replace").decode()
+    wait = max(limits.by_address.blocked(address), limits.by_account.blocked(email))
+    if wait > 0:
+        record(db, action="auth.login_blocked", actor_id=None, actor_email=attempted,
+               target=channel, address=address, reason="too many attempts")
+        db.commit()
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                            f"too many login attempts; try again in {int(wait) + 1} s",
+                            headers={"Retry-After": str(int(wait) + 1)})
+    limits.by_address.hit(address)
+    user = by_email(db, email) if len(email) <= 254 else None
+    ok = verify_password(user.password_hash if user else DUMMY_HASH, password)
+    if not ok or user is None or not user.is_active:
+        limits.by_account.hit(email)
+        record(db, action="auth.login_failed", actor_id=user.id if user else None,
+               actor_email=attempted, target=channel, address=address,
+               reason="inactive account" if ok and user is not None else "wrong credentials")
+        db.commit()
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong email or password",
+                            headers={"WWW-Authenticate": "Bearer"})
+    limits.by_account.reset(email)
+    record(db, action="auth.login", actor_id=user.id, actor_email=user.email, target=channel,
+           address=address)
+    db.commit()
+    return user
 
 
 def create_user(db: Session, data: UserCreate, actor: User | None, address: str = "") -> User:
