@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Set up and run the whole test suite: PostgreSQL (as root: installed and started from
-# Debian's packages), the venv with test tools, lint, then pytest. Fails when no test ran.
+# Set up and run the whole test suite: PostgreSQL and Chromium (as root: installed and
+# started from Debian's packages), the venv with test tools, lint, then pytest. Fails when no
+# test ran.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh test
@@ -11,6 +12,11 @@ if [ -z "${EXOTUNE_TEST_POSTGRES_URL:-}" ]; then
     else
         echo "not root and EXOTUNE_TEST_POSTGRES_URL unset: PostgreSQL tests will be skipped" >&2
     fi
+fi
+if [ "$(id -u)" -eq 0 ]; then
+    bash scripts/ci_chromium.sh
+else
+    echo "not root: the browser tests run only if /usr/bin/chromium is installed" >&2
 fi
 .venv/bin/ruff check .
 set +e
