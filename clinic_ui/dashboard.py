@@ -91,8 +91,8 @@ class Dashboard:
     @staticmethod
     def _set_camera(client: viser.ClientHandle) -> None:
         client.camera.up_direction = (0.0, 0.0, 1.0)
-        client.camera.position = (-0.2, -1.9, 1.7)
-        client.camera.look_at = (-0.2, 0.45, 0.2)
+        client.camera.position = (-1.0, -1.5, 1.9)
+        client.camera.look_at = (-0.2, 0.5, 0.15)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:

@@ -20,15 +20,18 @@ LISTED = 200
 
 
 class _Layout:
-    def __init__(self, ctx: ClientContext, tabs: GuiTabGroupHandle) -> None:
+    def __init__(self, ctx: ClientContext, headers: GuiFolderHandle,
+                 tabs: GuiTabGroupHandle) -> None:
         self._ctx = ctx
+        self._headers = headers
         self._tabs = tabs
 
     def tab(self, title: str) -> GuiTabHandle:
         return self._tabs.add_tab(title)
 
-    def footer(self, title: str) -> GuiFolderHandle:
-        return self._ctx.client.gui.add_folder(title)
+    def header(self, title: str) -> GuiFolderHandle:
+        with self._headers:
+            return self._ctx.client.gui.add_folder(title)
 
 
 class Workspace:
@@ -49,8 +52,10 @@ class Workspace:
         self.search.on_update(ctx.action(lambda _: self._list()))
         self.picker.on_update(ctx.action(lambda _: self._pick()))
         self.codes: dict[str, int] = {}
+        # A borderless group above the tabs, so views' always-visible folders sit there.
+        headers = gui.add_folder(None)
         tabs = gui.add_tab_group()
-        layout = _Layout(ctx, tabs)
+        layout = _Layout(ctx, headers, tabs)
         self.views: list[View] = [factory(ctx, layout) for factory in views]
         ctx.patients_changed.connect(self._created)
         with ctx.lock:

@@ -1,7 +1,8 @@
 """The dashboard's views and the extension point for more.
 
 A view is built once per verified browser tab by a factory ``(ctx, layout) -> View``: it adds
-its tabs (``layout.tab``), a folder under the tabs if it needs one (``layout.footer``) and
+its tabs (``layout.tab``), a folder above the tabs if it must stay in sight
+(``layout.header``) and
 scene nodes under its own prefix, and listens to the tab's signals (``ctx.patient_changed``,
 ``ctx.profile_changed``, ...). The session views (session control, 3D arm, live plots,
 inference trace, experiments, review) join by adding their factories to the tuple given to
@@ -24,7 +25,9 @@ class Layout(Protocol):
 
     def tab(self, title: str) -> GuiTabHandle: ...
 
-    def footer(self, title: str) -> GuiFolderHandle: ...
+    def header(self, title: str) -> GuiFolderHandle:
+        """A folder above the tabs, always in sight (the profile draft; later the E-STOP)."""
+        ...
 
 
 class View(Protocol):

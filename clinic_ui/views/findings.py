@@ -16,20 +16,25 @@ def _where(f: FindingOut) -> str:
     return " · ".join(parts)
 
 
-def findings_markdown(found: list[FindingOut]) -> str:
+def _line(f: FindingOut) -> str:
+    mark = "⛔" if f.severity == "error" else "⚠️"
+    return f"- {mark} *{html.escape(_where(f))}* — {f.check}: {html.escape(f.message)}"
+
+
+def findings_markdown(found: list[FindingOut]) -> tuple[str, str]:
+    """What stays in sight (a summary, and every error: they block saving) and the warnings
+    (worth a look, shown folded)."""
     errors = [f for f in found if f.severity == "error"]
     warnings = [f for f in found if f.severity == "warning"]
     if not found:
-        return "**Checks:** no findings: complete, consistent and continuous."
-    head = "**Checks:** "
+        return "**Checks:** no findings: complete, consistent and continuous.", ""
+    parts = []
     if errors:
-        head += (f"{len(errors)} error{'s' * (len(errors) != 1)} — fix them to save"
-                 + (f", and {len(warnings)} warning{'s' * (len(warnings) != 1)}"
-                    if warnings else ""))
-    else:
-        head += f"{len(warnings)} warning{'s' * (len(warnings) != 1)} (saving is allowed)"
-    lines = [head]
-    for f in errors + warnings:
-        mark = "⛔" if f.severity == "error" else "⚠️"
-        lines.append(f"- {mark} *{html.escape(_where(f))}* — {f.check}: {html.escape(f.message)}")
-    return "\n".join(lines)
+        parts.append(f"{len(errors)} error{'s' * (len(errors) != 1)}: fix them to save")
+    if warnings:
+        parts.append(f"{len(warnings)} warning{'s' * (len(warnings) != 1)}"
+                     + ("" if errors else " (saving is allowed; see Warnings below)"))
+    head = "**Checks:** " + ", ".join(parts)
+    if errors:
+        head += "\n" + "\n".join(_line(f) for f in errors)
+    return head, "\n".join(_line(f) for f in warnings) or "No warnings."

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from pydantic import TypeAdapter
 from viser import GuiFolderHandle, GuiInputHandle, GuiMarkdownHandle, GuiPlotlyHandle
 
 from clinic_ui import mf_plots, rule_table
 from clinic_ui.context import ClientContext
 from clinic_ui.draft import CONTROLLERS, Draft
-from clinic_ui.surfaces import surface
+from clinic_ui.surfaces import HEIGHT, surface
 from clinic_ui.views import Layout
 from clinic_ui.views.findings import findings_markdown
 from core_fuzzy.spec import ControllerSpec
@@ -24,8 +25,11 @@ from sim_device.settings import TuningProfile
 NO_RULE = "— no rule"
 TITLES = {"f_Ed": "f_Ed · dominant gain (Table I)", "f_Eo": "f_Eo · opposing gain (Table II)"}
 #: Where each controller's surface sits in the scene (x offset of its unit square).
-SCENE_X = {"f_Ed": -1.2, "f_Eo": 0.2}
+SCENE_X = {"f_Ed": -1.35, "f_Eo": 0.35}
 _reason = TypeAdapter(Reason)
+#: The edges of the surface's unit square and its output axis, as reference lines.
+_BOX = np.array([[[0, 0, 0], [1, 0, 0]], [[1, 0, 0], [1, 1, 0]], [[1, 1, 0], [0, 1, 0]],
+                 [[0, 1, 0], [0, 0, 0]], [[0, 1, 0], [0, 1, HEIGHT]]], dtype=np.float32)
 
 
 class _ControllerWidgets:
@@ -84,9 +88,9 @@ class TunerView:
                           for n in CONTROLLERS}
         for name in CONTROLLERS:
             self.widgets[name] = _ControllerWidgets(rule_folders[name], mf_folders[name])
-        with layout.footer("Profile"):
+        with layout.header("Profile"):
             self.status = gui.add_markdown("No patient picked.")
-            self.findings = gui.add_markdown("")
+            self.checks = gui.add_markdown("")
             self.save = gui.add_button("Save as new version…", icon="device-floppy",
                                        disabled=True, visible=ctx.viewer.can_edit)
             self.discard = gui.add_button("Discard changes", icon="arrow-back-up",
@@ -94,6 +98,8 @@ class TunerView:
                                           visible=ctx.viewer.can_edit)
             if not ctx.viewer.can_edit:
                 gui.add_markdown("*You can look at profiles; saving needs a clinician.*")
+            with gui.add_folder("Warnings", expand_by_default=False):
+                self.warnings = gui.add_markdown("")
         self.save.on_click(ctx.action(self._ask_reason))
         self.discard.on_click(ctx.action(lambda _: self._reload(self._loaded())))
         ctx.patient_changed.connect(self._on_patient)
@@ -117,7 +123,7 @@ class TunerView:
     def _show_nothing(self, text: str) -> None:
         self.rules_intro.content = self.mf_intro.content = text
         self.status.content = text
-        self.findings.content = ""
+        self.warnings.content = self.checks.content = ""
         self.save.disabled = self.discard.disabled = True
         for w in self.widgets.values():
             w.rules_folder.visible = w.mf_folder.visible = False
@@ -182,7 +188,7 @@ class TunerView:
                 folder = gui.add_folder(f"{var.name} · {var.description or 'input'}")
                 w.handles.append(folder)
                 with folder:
-                    w.plots[var.name] = gui.add_plotly(mf_plots.memberships(var), aspect=2.0,
+                    w.plots[var.name] = gui.add_plotly(mf_plots.memberships(var), aspect=0.5,
                                                        config={"displayModeBar": False})
                     lo, hi = var.range
                     for term in var.terms:
@@ -303,7 +309,7 @@ class TunerView:
                             var, highlight[1] if highlight and highlight[0] == var.name else None)
         found = draft.findings()
         errors = [f for f in found if f.severity == "error"]
-        self.findings.content = findings_markdown(found)
+        self.checks.content, self.warnings.content = findings_markdown(found)
         changes = draft.changes
         loaded = self.ctx.patient
         active = loaded.active_version if loaded else None
@@ -325,11 +331,13 @@ class TunerView:
         if name not in self._frames:
             # A parent node to hide the controller's surface and labels with, in one go.
             scene.add_frame(f"/tuner/{name}", show_axes=False)
+            scene.add_line_segments(f"/tuner/{name}/box", _BOX + np.array([x, 0.0, 0.0]),
+                                    colors=(150, 160, 170), thickness=0.006)
             self._frames.add(name)
         scene.add_mesh_trimesh(f"/tuner/{name}/surface", surf.mesh, position=(x, 0.0, 0.0))
         a, b = spec.inputs[0], spec.inputs[1]
         scene.add_label(f"/tuner/{name}/title", f"{name}: {spec.output.name} over "
-                        f"{a.name} × {b.name}", position=(x + 0.5, 1.1, 0.75))
+                        f"{a.name} × {b.name}", position=(x + 0.5, 1.05, HEIGHT + 0.15))
         scene.add_label(f"/tuner/{name}/x", f"{a.name} {a.range[0]:g} → {a.range[1]:g}",
                         position=(x + 0.5, -0.12, 0.0))
         scene.add_label(f"/tuner/{name}/y", f"{b.name} {b.range[0]:g} → {b.range[1]:g}",

@@ -106,7 +106,9 @@ def test_clinician_edits_a_rule_sees_checks_and_surface_and_saves(served, browse
     before_summary = _text(summary)
     checks = page.locator("p", has_text=re.compile(r"^Checks:"))
     assert "warning" in _text(checks)
+    page.get_by_text("Warnings", exact=True).click()  # unfold the warnings
     unused = page.locator("li", has_text="f_Ed · delta.no_change")
+    page.locator("li", has_text="f_Eo · delta.increase").wait_for()
     assert unused.count() == 0
     canvas = page.locator("canvas").first
     page.wait_for_timeout(500)  # the surfaces' first frames
