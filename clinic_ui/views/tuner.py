@@ -334,7 +334,9 @@ class TunerView:
             scene.add_line_segments(f"/tuner/{name}/box", _BOX + np.array([x, 0.0, 0.0]),
                                     colors=(150, 160, 170), thickness=0.006)
             self._frames.add(name)
-        scene.add_mesh_trimesh(f"/tuner/{name}/surface", surf.mesh, position=(x, 0.0, 0.0))
+        # No shadows: they cost every frame and say nothing about a control surface.
+        scene.add_mesh_trimesh(f"/tuner/{name}/surface", surf.mesh, position=(x, 0.0, 0.0),
+                               cast_shadow=False, receive_shadow=False)
         a, b = spec.inputs[0], spec.inputs[1]
         scene.add_label(f"/tuner/{name}/title", f"{name}: {spec.output.name} over "
                         f"{a.name} × {b.name}", position=(x + 0.5, 1.05, HEIGHT + 0.15))

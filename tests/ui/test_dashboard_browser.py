@@ -185,3 +185,52 @@ def test_viewer_cannot_save(served, page):
     assert page.locator("text=New patient").count() == 0 or \
         not page.locator("text=New patient").first.is_visible()
 
+
+
+def test_versions_export_import_and_make_active(served, page, tmp_path):
+    url = _url(served)
+    uikit.login(page, url, "admin@ui.test")  # an admin sees every care team's patients
+    _pick_patient(page, "P-B1")
+    page.get_by_role("tab", name="Versions").click()
+    body = page.locator("body")
+    page.get_by_text("Controller files", exact=True).click()
+    files = uikit.folder(body, "Controller files")
+    uikit.choose(page, files, "Format", "fis")
+    with page.expect_download() as download:
+        page.get_by_role("button", name="Download from this version").click()
+    assert download.value.suggested_filename == "P-B1_v1_f_Ed.fis"
+    saved = tmp_path / "f_Ed.fis"
+    download.value.save_as(saved)
+    assert "[System]" in saved.read_text()
+
+    # The file comes back (as if tuned in MATLAB) into f_Ed of the editor, then one more edit.
+    tuned = tmp_path / "tuned_f_Ed.fis"
+    tuned.write_text(saved.read_text())
+    page.locator("input[type=file]").set_input_files(str(tuned))
+    page.get_by_text(re.compile("imported f_Ed from tuned_f_Ed.fis")).wait_for()
+    page.get_by_role("tab", name="Rules").click()
+    ed = uikit.folder(body, F_ED)
+    uikit.choose(page, uikit.folder(ed, "I_h is movement"), "G_d sensitive", "increase")
+    page.get_by_role("button", name="Save as new version…").click()
+    dialog = page.get_by_role("dialog")
+    uikit.field_row(dialog, "Reason").locator("textarea").fill("Tuned offline in MATLAB")
+    uikit.field_row(dialog, "Make it the active version").locator("input").uncheck()
+    dialog.get_by_role("button", name="Save", exact=True).click()
+    page.get_by_text(re.compile(r"version 2 ·")).wait_for()
+
+    page.get_by_role("tab", name="Versions").click()
+    uikit.choose(page, body, "Version", uikit.dropdown_options(page, body, "Version")[0])
+    page.get_by_text(re.compile(r"difference\(s\) from version 1")).wait_for()
+    page.get_by_role("button", name="Make active…").click()
+    dialog = page.get_by_role("dialog")
+    uikit.field_row(dialog, "Reason").locator("textarea").fill("Use the MATLAB tuning")
+    dialog.get_by_role("button", name="Make active", exact=True).click()
+    page.get_by_text(re.compile(r"version 2 \(active\)")).wait_for()
+
+    app = served[0].app
+    with app.state.sessions() as db:
+        actions = [(e.action, e.reason) for e in db.scalars(
+            select(AuditEntry).where(AuditEntry.actor_email == "admin@ui.test",
+                                     AuditEntry.action.like("profile.%")))]
+    assert actions == [("profile.import", "Tuned offline in MATLAB"),
+                       ("profile.activate", "Use the MATLAB tuning")]

@@ -133,16 +133,25 @@ def folder(scope: Any, title: str) -> Any:
 
 def field_row(scope: Any, label: str) -> Any:
     """The row (label + input) of the GUI element labelled ``label`` under ``scope``."""
-    page = scope.page
-    return scope.locator("div.mantine-Flex-root").filter(
-        has=page.locator("label").get_by_text(label, exact=True)).filter(
-        has=page.locator("input, textarea")).last
+    # One XPath from the label up to its row: filtering every row with has= is far slower
+    # on viser's large DOM.
+    return scope.locator(
+        f"xpath=.//label[normalize-space(.)={_xpath_literal(label)}]"
+        "/ancestor::div[contains(@class, 'mantine-Flex-root')][1]").last
+
+
+def _xpath_literal(text: str) -> str:
+    return f"'{text}'" if "'" not in text else f'"{text}"'
 
 
 def choose(page: Any, scope: Any, label: str, option: str) -> None:
     """Pick ``option`` in the dropdown labelled ``label``."""
-    field_row(scope, label).locator("input").first.click()
-    page.get_by_role("option", name=option, exact=True).click()
+    # force: Playwright's stability check waits for two equal animation frames, and frames
+    # come slowly while software WebGL draws the scene; the elements are there and visible.
+    field_row(scope, label).locator("input").first.click(force=True)
+    choice = page.get_by_role("option", name=option, exact=True)
+    choice.wait_for()
+    choice.click(force=True)
 
 
 def dropdown_value(scope: Any, label: str) -> str:
@@ -160,7 +169,7 @@ def login(page: Any, url: str, email: str, password: str = PASSWORD) -> None:
 
 
 def dropdown_options(page: Any, scope: Any, label: str) -> list[str]:
-    field_row(scope, label).locator("input").first.click()
+    field_row(scope, label).locator("input").first.click(force=True)
     options = page.get_by_role("option")
     options.first.wait_for()
     names = [o.inner_text().strip() for o in options.all()]
