@@ -97,6 +97,19 @@ class LoginStore:
             login.last_seen = self._clock()
         return login
 
+    def is_live(self, sid: str) -> bool:
+        """Whether ``sid`` is open and not idle past the timeout (ends nothing)."""
+        with self._lock:
+            login = self._logins.get(sid)
+            return login is not None and self._clock() - login.last_seen <= self.idle_s
+
+    def touch_live(self, sid: str) -> None:
+        """Mark ``sid`` active now if it is open (ends nothing)."""
+        with self._lock:
+            login = self._logins.get(sid)
+            if login is not None:
+                login.last_seen = self._clock()
+
     def idle_left(self, login: Login) -> float:
         return max(0.0, self.idle_s - (self._clock() - login.last_seen))
 

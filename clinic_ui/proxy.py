@@ -61,7 +61,9 @@ def ui_slash() -> RedirectResponse:
 @router.get("/ui/{path:path}")
 async def ui_page(request: Request, path: str) -> Response:
     state = _state(request)
-    if state.login_of(request.cookies, touch=True) is None:
+    # In a thread: a login found expired here is ended, and its end is written to the audit
+    # log, which must not block the event loop.
+    if await asyncio.to_thread(state.login_of, request.cookies, touch=True) is None:
         to_login = "../" * (path.count("/") + 1) + "login"
         return RedirectResponse(to_login, status_code=303, headers={"Cache-Control": "no-store"})
     if state.http is None:
@@ -99,7 +101,7 @@ def _gzipped(state: UiState, path: str, body: bytes) -> bytes:
 @router.websocket("/ui/")
 async def ui_socket(websocket: WebSocket) -> None:
     state = _state(websocket)
-    login = state.login_of(websocket.cookies, touch=True)
+    login = await asyncio.to_thread(state.login_of, websocket.cookies, touch=True)
     if login is None or not same_origin(websocket.headers) or state.upstream_port is None:
         # Closing before accepting refuses the handshake (HTTP 403): nothing reaches viser.
         await websocket.close(code=1008)
@@ -152,9 +154,11 @@ async def _browser_to_viser(websocket: WebSocket, upstream: ClientConnection, st
         except ConnectionClosed:
             return
         # What the person does on the dashboard (clicks, edits, moving the view) arrives as
-        # these messages; the viser client sends nothing on its own while left alone.
-        if state.logins.touch(sid) is None:
+        # these messages; the viser client sends nothing on its own while left alone. An
+        # expired login is ended by the sweeper (in a thread), not here on the event loop.
+        if not state.logins.is_live(sid):
             return
+        state.logins.touch_live(sid)
 
 
 async def _viser_to_browser(upstream: ClientConnection, websocket: WebSocket) -> None:
