@@ -12,6 +12,13 @@ from server.devices import commands as device_cli
 from sim_device import cli as sim_cli
 
 
+def _mount_dashboard(app: object, settings: object) -> None:
+    # Lazy: viser loads only for `serve`, and the server package itself never imports it.
+    from clinic_ui import mount
+
+    mount(app, settings)  # type: ignore[arg-type]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="exotune",
@@ -19,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fuzzy_cli.register(sub)
     sim_cli.register(sub)
-    server_cli.register(sub)
+    server_cli.register(sub, extend_app=_mount_dashboard)
     device_cli.register(sub)
     return parser
 

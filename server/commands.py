@@ -6,16 +6,23 @@ import argparse
 import getpass
 import os
 import sys
+from collections.abc import Callable
+from typing import Any
 
 from pydantic import ValidationError
 
+#: Adds to the app before it serves (the composition root passes the dashboard's mount).
+AppExtension = Callable[[Any, Any], object]
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("serve", help="start the API (embedded SQLite by default)")
+
+def register(sub: argparse._SubParsersAction,  # type: ignore[type-arg]
+             extend_app: AppExtension | None = None) -> None:
+    p = sub.add_parser("serve", help="start the API and the dashboard (embedded SQLite by "
+                                     "default)")
     p.add_argument("--host", default=None, help="bind address (default EXOTUNE_HOST or "
                                                 "127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default EXOTUNE_PORT or 8000)")
-    p.set_defaults(handler=cmd_serve)
+    p.set_defaults(handler=cmd_serve, extend_app=extend_app)
 
     db = sub.add_parser("db", help="database migrations")
     dbs = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND")
@@ -65,9 +72,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print("error: the database is not at the latest migration; run `exotune db upgrade`",
               file=sys.stderr)
         return 2
+    extend = getattr(args, "extend_app", None)
+    if extend is not None:
+        extend(app, settings)
     boot = bootstrap(app.state.sessions, settings)
     url = f"http://{settings.host}:{settings.port}"
-    print(f"exotune API on {url}  (docs: {url}/docs; database: {_safe(settings.url)})")
+    if extend is not None:
+        print(f"exotune on {url}/  (open it and log in; API docs: {url}/docs; database: "
+              f"{_safe(settings.url)})")
+    else:
+        print(f"exotune API on {url}  (docs: {url}/docs; database: {_safe(settings.url)})")
     if boot.admin_email:
         print(f"created admin account {boot.admin_email}")
         if boot.generated_password:
