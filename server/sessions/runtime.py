@@ -266,6 +266,19 @@ class LiveSession:
             return diff
         return self.call(apply)
 
+    def use_controllers(self, f_ed: Any, f_eo: Any, settings: Any,
+                        user_id: int | None) -> None:
+        """Tune with other controllers and tuner settings from the next period on (the
+        gains carry over)."""
+        def apply() -> None:
+            self._tuner = GainTuner(f_ed, f_eo, settings, gain_bicep=self._gains[0],
+                                    gain_tricep=self._gains[1])
+            self._tuner_every = max(1, round(settings.period_s * self.device.rate_hz))
+            self._since_tune = 0
+            self._event("controllers", {"period_s": settings.period_s,
+                                        "enabled": self._tuner_enabled}, user_id)
+        self.call(apply)
+
     def marker(self, label: str, note: str, user_id: int | None) -> float:
         def apply() -> float:
             self._event("marker", {"label": label, "note": note}, user_id)

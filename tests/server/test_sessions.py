@@ -523,3 +523,32 @@ def test_the_server_runs_at_most_max_sessions(client, world, app) -> None:
             client.post(f"{S}/{s['id']}/stop", headers=world.clin_a.headers)
     finally:
         mgr.max_sessions = saved
+
+
+def test_trying_a_profile_on_the_device_changes_the_tuning_without_saving(
+        client, world, app, engine) -> None:
+    from server.sessions import service
+    from server.users.models import User
+    from sim_device.settings import TuningProfile
+
+    s = start(client, world)
+    sid = s["id"]
+    time.sleep(0.5)
+    spec = TuningProfile().model_dump(mode="json", by_alias=True)
+    for name in ("f_Ed", "f_Eo"):  # every rule says "no change"
+        for term in spec["controllers"][name]["output"]["terms"]:
+            term["consequent"]["value"] = 0.0
+    still = TuningProfile.model_validate(spec)
+    mgr = app.state.session_manager
+    with app.state.sessions() as db:
+        row = db.get(DeviceSession, sid)
+        user = db.get(User, world.clin_a.id)
+        service.try_profile(db, mgr, row, user, still, "127.0.0.1")
+    time.sleep(0.15)  # the next tuning period runs the tried controllers
+    got = frames(client, sid, world.clin_a.token, 1.0)
+    assert len({(f["gain_b"], f["gain_t"]) for f in got}) == 1  # nothing moves the gains now
+    versions = client.get(f"{API}/patients/{world.patient_a}/profiles",
+                          headers=world.clin_a.headers).json()
+    assert len(versions) == 1  # nothing saved
+    assert _audit(engine, "session.try_profile")
+    client.post(f"{S}/{sid}/stop", headers=world.clin_a.headers)

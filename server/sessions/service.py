@@ -1,0 +1,125 @@
+"""Session actions with their audit entries: what the REST API and the dashboard both call.
+
+Each function checks the session is live, applies the action on its device loop (answering
+once applied), writes the audit entry and commits. A state that forbids the action raises
+HTTPException 409 with a sentence saying why."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import HTTPException, status
+from sqlalchemy.orm import Session
+
+from core_fuzzy.engine import compile_spec
+from server.audit.service import record
+from server.sessions.manager import SessionManager
+from server.sessions.models import FINAL_STATUSES, DeviceSession
+from server.sessions.runtime import LiveSession, SessionError
+from server.users.models import User
+from sim_device.settings import TuningProfile
+
+
+def live_session(mgr: SessionManager, row: DeviceSession) -> LiveSession:
+    live = mgr.get(row.id)
+    if live is None or not live.alive or row.status in FINAL_STATUSES:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"session {row.id} is not running (it is {row.status})")
+    return live
+
+
+def _conflict(exc: SessionError) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT, str(exc))
+
+
+def _audit(db: Session, row: DeviceSession, user: User, action: str, address: str,
+           old: Any = None, new: Any = None, reason: str = "") -> None:
+    record(db, action=action, actor_id=user.id, actor_email=user.email,
+           patient_id=row.patient_id, target=f"session:{row.id}", old=old, new=new,
+           reason=reason, address=address)
+    db.commit()
+
+
+def estop(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
+          address: str) -> None:
+    """Standby within one chunk; leaving it needs resume."""
+    live = live_session(mgr, row)
+    before = live.snapshot()
+    try:
+        live.estop(user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+    _audit(db, row, user, "session.estop", address,
+           old={"status": before.status, "mode": before.mode},
+           new={"status": "standby", "mode": "standby"})
+
+
+def resume(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
+           address: str) -> str:
+    """Leave standby (e-stop, fault or a standby setting) to the last mode; that mode."""
+    live = live_session(mgr, row)
+    before = live.snapshot()
+    try:
+        mode = live.resume(user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+    _audit(db, row, user, "session.resume", address,
+           old={"standby_reason": before.standby_reason, "faults": before.faults},
+           new={"mode": mode})
+    return mode
+
+
+def change_settings(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
+                    changes: dict[str, Any], reason: str, address: str) -> dict[str, Any]:
+    """Apply already-validated changes (sessions.schemas.SettingsPatch); {name: [old, new]}."""
+    live = live_session(mgr, row)
+    try:
+        diff = live.update(changes, user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+    if diff:
+        _audit(db, row, user, "session.settings", address,
+               old={k: v[0] for k, v in diff.items()}, new={k: v[1] for k, v in diff.items()},
+               reason=reason)
+    return diff
+
+
+def add_marker(mgr: SessionManager, row: DeviceSession, user: User, label: str,
+               note: str = "") -> float:
+    """A marker at the current device time (stored with the recording); that time."""
+    live = live_session(mgr, row)
+    try:
+        return live.marker(label, note, user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+
+
+def calibrate(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
+              address: str) -> None:
+    """Start the guided calibration; progress in the snapshot and the frames."""
+    live = live_session(mgr, row)
+    if live.snapshot().standby_reason in ("estop", "fault"):
+        raise HTTPException(status.HTTP_409_CONFLICT, "the session is in standby after an "
+                            "e-stop or fault: resume it first")
+    try:
+        live.calibrate(user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+    _audit(db, row, user, "session.calibrate", address, new={"started": True})
+
+
+def try_profile(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
+                profile: TuningProfile, address: str) -> None:
+    """Run both controllers and the tuner settings of an unsaved ``profile`` on the session
+    ("try on device"); nothing is saved as a version. The caller has validated and checked
+    the profile (profiles.service.findings) as it would before a save."""
+    live = live_session(mgr, row)
+    f_ed = compile_spec(profile.controllers.f_Ed)
+    f_eo = compile_spec(profile.controllers.f_Eo)
+    try:
+        live.use_controllers(f_ed, f_eo, profile.tuner, user.id)
+    except SessionError as exc:
+        raise _conflict(exc) from None
+    _audit(db, row, user, "session.try_profile", address,
+           new={"profile": profile.model_dump(mode="json", by_alias=True)},
+           reason="tried on the device, not saved")
