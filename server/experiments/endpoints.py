@@ -7,9 +7,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import Response
-from sqlalchemy import func, select, update
+from sqlalchemy import select, update
 
-from server.audit.service import record
 from server.core.db import utcnow
 from server.core.deps import CurrentUser, EditorUser, SessionDep, TokenFirstRoute, client_address
 from server.core.schemas import (
@@ -20,13 +19,12 @@ from server.core.schemas import (
     Problem,
     as_json,
     naming,
-    unknown_reference,
 )
+from server.experiments import service
 from server.experiments.models import Experiment
 from server.experiments.schemas import ExperimentCreate, ExperimentOut
 from server.patients.models import Patient
 from server.patients.service import get_visible, visible
-from server.profiles.models import ProfileVersion
 from server.users.models import User
 
 router = APIRouter(prefix="/api/v1/experiments", tags=["experiments"],
@@ -61,37 +59,9 @@ def _visible(db: SessionDep, user: User, experiment_id: int) -> Experiment:
 def start_experiment(data: ExperimentCreate, user: EditorUser, db: SessionDep,
                      request: Request) -> ExperimentOut:
     """Queue the protocol; follow ``progress`` with GET until ``status`` is done."""
-    try:
-        patient = get_visible(db, user, data.patient_id)
-    except HTTPException:
-        raise unknown_reference(("body", "patient_id"), f"no patient {data.patient_id}",
-                                data.patient_id) from None
-    version = data.profile_version or patient.active_version
-    if version is None or db.scalar(select(ProfileVersion.id).where(
-            ProfileVersion.patient_id == patient.id, ProfileVersion.version == version)) \
-            is None:
-        raise unknown_reference(("body", "profile_version"),
-                                f"patient {patient.id} has no profile version {version}",
-                                version)
-    waiting = db.scalar(select(func.count()).select_from(Experiment).where(
-        Experiment.status.in_(("queued", "running"))))
-    limit = request.app.state.settings.max_experiments
-    if waiting >= limit:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"{waiting} experiments are waiting or running, the most this "
-                            "server queues (EXOTUNE_MAX_EXPERIMENTS): try again when one is "
-                            "done")
-    row = Experiment(patient_id=patient.id, profile_version=version, patients=data.patients,
-                     seed=data.seed, status="queued", progress=0.0, created_by=user.id,
-                     error="")
-    db.add(row)
-    db.flush()
-    record(db, action="experiment.start", actor_id=user.id, actor_email=user.email,
-           patient_id=patient.id, target=f"experiment:{row.id}",
-           new={"profile_version": version, "patients": data.patients, "seed": data.seed},
-           address=client_address(request))
-    db.commit()
-    request.app.state.experiments.submit(row.id)
+    row = service.start(db, user, data.patient_id, data.profile_version, data.patients,
+                        data.seed, client_address(request), request.app.state.experiments,
+                        request.app.state.settings.max_experiments)
     return _out(row)
 
 
