@@ -30,6 +30,7 @@ def mount(app: FastAPI, settings: Settings, *, ui: DashboardSettings | None = No
     default views (the session views are added this way)."""
     ui = ui if ui is not None else DashboardSettings()
     state = UiState.create(settings, ui, app.state.sessions)
+    state.app_state = app.state
     app.state.ui = state
     dashboard = Dashboard(state, views if views is not None else default_views())
     app.state.dashboard = dashboard

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import httpx
 from fastapi import Request
@@ -24,6 +25,9 @@ class UiState:
     logins: LoginStore
     signer: cookie.CookieSigner
     tickets: Tickets
+    #: The API app's ``state``: the services the dashboard shares with the REST API
+    #: (``experiments``, ``session_manager``, ``settings``), set by ``mount``.
+    app_state: Any = field(default=None)
     #: Where viser listens (127.0.0.1 and the port it bound), set when it starts.
     upstream_port: int | None = field(default=None)
     #: The client for viser's page while it runs.
