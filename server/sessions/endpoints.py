@@ -198,8 +198,16 @@ def resume_session(session_id: IdPath, user: EditorUser, db: SessionDep,
     return _out(row, mgr)
 
 
+#: SettingsPatch refuses (422) a change that names no setting with a value; its generated
+#: schema, every field optional and nullable, admits one, so the route's body schema adds it.
+SOME_SETTING: dict[str, Any] = {"anyOf": [
+    {"required": [name], "properties": {name: {"not": {"type": "null"}}}}
+    for name in SettingsPatch.model_fields if name != "reason"]}
+
+
 @router.patch("/{session_id}/settings", response_model=SessionOut,
-              responses={**ACT, **BODY_ERRORS})
+              responses={**ACT, **BODY_ERRORS}, openapi_extra={"requestBody": {"content": {
+                  "application/json": {"schema": SOME_SETTING}}}})
 def change_settings(session_id: IdPath, data: SettingsPatch, user: EditorUser, db: SessionDep,
                     request: Request) -> SessionOut:
     """Change gains, mode, thresholds, movement type or the tuner of a running session."""
