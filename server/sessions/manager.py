@@ -192,7 +192,9 @@ class SessionManager:
             rt_priority=self.rt_priority)
         # A full collection of the imported world (numpy, numba, SQLAlchemy: ~300k objects)
         # holds the interpreter lock for 50-100 ms, ten device chunks. Objects alive now
-        # stay alive; out of the collector's sight, a later full collection is short.
+        # stay alive; out of the collector's sight, a later full collection is short. A
+        # young collection first (milliseconds), so recent cyclic garbage is not frozen.
+        gc.collect(1)
         gc.freeze()
         with self._lock:
             self._live[session_row.id] = live

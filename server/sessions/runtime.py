@@ -94,7 +94,7 @@ class Snapshot:
     faults: list[str]
     calibration: dict[str, Any] | None
     t: float
-    timing: dict[str, float]
+    timing: dict[str, bool | int | float]
     recording_error: str | None
 
 
@@ -492,10 +492,12 @@ class LiveSession:
             t=self._t,
             timing=self._timing(), recording_error=self.recording_error)
 
-    def _timing(self) -> dict[str, float]:
-        out = {"realtime": self.realtime, "chunks": self.timing.chunks, "late": self.timing.late,
-               "resyncs": self.timing.resyncs, "max_late_ms": round(self.timing.max_late_ms, 3),
-               "loop_busy_s": round(self.timing.busy_s, 6)}
+    def _timing(self) -> dict[str, bool | int | float]:
+        t = self.timing
+        out: dict[str, bool | int | float] = {
+            "realtime": self.realtime, "chunks": t.chunks, "late": t.late,
+            "resyncs": t.resyncs, "max_late_ms": round(t.max_late_ms, 3),
+            "loop_busy_s": round(t.busy_s, 6)}
         stats = getattr(self.recorder, "stats", None)
         if stats is not None and not callable(stats):
             out["recording_cpu_s"] = round(stats.writer_cpu_s, 6)

@@ -108,7 +108,9 @@ class LiveOut(Out):
     faults: list[str]
     calibration: dict[str, Any] | None
     t: float = Field(description="device time of the latest sample, s")
-    timing: dict[str, float]
+    timing: dict[str, bool | int | float] = Field(
+        description="realtime (the loop runs under SCHED_RR), chunks, late (> 5 ms after "
+                    "their deadline), resyncs, max_late_ms, loop_busy_s, recording_cpu_s")
     recording_error: str | None = Field(description="set when the recording lost data or "
                                                     "cannot be written; the session runs on")
     frame: dict[str, Any] | None = Field(description="the latest telemetry frame")
