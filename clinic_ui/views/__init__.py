@@ -40,8 +40,9 @@ ViewFactory = Callable[["ClientContext", Layout], View]
 
 def default_views() -> tuple[ViewFactory, ...]:
     """The views that need no device session: patient, rule and MF editors, versions."""
+    from clinic_ui.views.experiments import ExperimentsView
     from clinic_ui.views.patients import PatientsView
     from clinic_ui.views.tuner import TunerView
     from clinic_ui.views.versions import VersionsView
 
-    return (PatientsView, TunerView, VersionsView)
+    return (PatientsView, TunerView, VersionsView, ExperimentsView)
