@@ -81,6 +81,21 @@ class Draft:
         """The checks every save runs (``server.profiles.service.findings``)."""
         return profiles.findings(self.profile)
 
+    def for_trial(self) -> TuningProfile:
+        """The profile "Try on device" runs, unsaved: only one the checks a save runs find
+        no error in (raises ``CheckError`` with the errors otherwise)."""
+        errors = [f for f in self.findings() if f.severity == "error"]
+        if errors:
+            raise profiles.CheckError(errors)
+        return self.profile
+
+    def trial_note(self) -> str:
+        """What a tried profile is, in words: the version it was loaded from and the edits."""
+        n = len(self.changes)
+        base = f"version {self.loaded_version}" if self.loaded_version else "a new profile"
+        edits = f" with {n} unsaved change{'s' * (n != 1)}" if n else " as it is"
+        return f"the editor's profile ({base}{edits})"
+
 
 def _dump(profile: TuningProfile) -> Any:
     return profile.model_dump(mode="json", by_alias=True)

@@ -55,3 +55,17 @@ def surface(spec: ControllerSpec, n: int = GRID) -> Surface:
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=_colors(w.ravel()),
                            process=False)
     return Surface(mesh, float(Z.min()), float(Z.max()), float(Z.mean()))
+
+
+def scene_point(spec: ControllerSpec, x1: float, x2: float, y: float) -> tuple[float, float,
+                                                                              float]:
+    """Where an operating point (the first two inputs and the output there) sits on
+    ``surface(spec)``, in the same unit-square scene coordinates; inputs and output are
+    clipped to their ranges, as the controller clips them."""
+    (a0, a1), (b0, b1) = spec.inputs[0].range, spec.inputs[1].range
+    lo, hi = spec.output.range
+
+    def unit(v: float, v0: float, v1: float) -> float:
+        return (min(max(v, v0), v1) - v0) / (v1 - v0)
+
+    return unit(x1, a0, a1), unit(x2, b0, b1), HEIGHT * unit(y, lo, hi)
