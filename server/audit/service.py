@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from sqlalchemy import insert
+from sqlalchemy.engine import Connection
 from sqlalchemy.orm import Session
 
 from server.audit.models import AuditEntry
@@ -23,3 +25,17 @@ def record(db: Session, *, action: str, actor_id: int | None, actor_email: str =
                        reason=reason, address=address)
     db.add(entry)
     return entry
+
+
+_INSERT = insert(AuditEntry)
+
+
+def record_now(conn: Connection, *, action: str, actor_id: int | None, actor_email: str = "",
+               patient_id: int | None = None, target: str = "", old: Any = None,
+               new: Any = None, reason: str = "", address: str = "") -> None:
+    """``record`` as one INSERT on ``conn``'s transaction now, without the ORM's unit of work
+    (the same columns and defaults; for the hot save path)."""
+    conn.execute(_INSERT, {
+        "action": action, "actor_id": actor_id, "actor_email": actor_email,
+        "patient_id": patient_id, "target": target, "old": _dump(old), "new": _dump(new),
+        "reason": reason, "address": address})

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import re
+import sqlite3
+import threading
+import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
+from typing import Any
 
 from sqlalchemy import DateTime, MetaData, create_engine, event
-from sqlalchemy.engine import Dialect, Engine
+from sqlalchemy.engine import Connection, Dialect, Engine, make_url
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
@@ -48,9 +55,113 @@ class UTCDateTime(TypeDecorator[datetime]):
         return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
 
 
+#: Statements that take SQLite's write lock, by their first word (a ``WITH ... INSERT`` would
+#: be missed and merely wait the slow way, in SQLite's busy handler; this code sends none).
+_WRITE = re.compile(r"\s*(?:INSERT|UPDATE|DELETE|REPLACE|CREATE|DROP|ALTER)\b", re.IGNORECASE)
+#: One in-process writer lock per SQLite file, shared by every engine on it in this process.
+_write_locks: dict[str, threading.Lock] = {}
+_write_locks_guard = threading.Lock()
+#: As long as a connection waits for the SQLite lock (busy_timeout, below) before "database is
+#: locked".
+SQLITE_LOCK_TIMEOUT_S = 30.0
+
+
+def _write_lock(path: str) -> threading.Lock:
+    key = os.path.realpath(path)
+    with _write_locks_guard:
+        return _write_locks.setdefault(key, threading.Lock())
+
+
+def _serialised_connection(lock: threading.Lock) -> type[sqlite3.Connection]:
+    """A sqlite3 connection class whose writes wait on ``lock`` in this process.
+
+    SQLite allows one writer per file. A second writer in WAL mode gets SQLITE_BUSY and its
+    busy handler sleeps and polls (1, 2, 5, ... up to 100 ms between tries), so under a steady
+    stream of saves a waiting writer sleeps far longer than the holder needs and latency goes
+    to seconds. Taking an in-process lock first, from the first write statement to the commit
+    or rollback -- exactly the span SQLite holds its own write lock -- queues this process's
+    writers on a lock that wakes the next one at once. SQLite's locking still decides
+    correctness (and still guards against other processes); this only removes the polling."""
+
+    class Cursor(sqlite3.Cursor):
+        connection: Connection
+
+        def execute(self, sql: str, parameters: Any = (), /) -> Cursor:
+            self.connection._before(sql)
+            try:
+                return super().execute(sql, parameters)
+            finally:
+                self.connection._after()
+
+        def executemany(self, sql: str, seq_of_parameters: Any, /) -> Cursor:
+            self.connection._before(sql)
+            try:
+                return super().executemany(sql, seq_of_parameters)
+            finally:
+                self.connection._after()
+
+    class Connection(sqlite3.Connection):
+        _holds = False
+
+        def cursor(self, factory: Any = Cursor) -> Any:
+            return super().cursor(factory)
+
+        # The shortcuts make a plain cursor in C; route them through ours.
+        def execute(self, sql: str, parameters: Any = (), /) -> Cursor:
+            return self.cursor().execute(sql, parameters)
+
+        def executemany(self, sql: str, seq_of_parameters: Any, /) -> Cursor:
+            return self.cursor().executemany(sql, seq_of_parameters)
+
+        def _before(self, sql: str) -> None:
+            if not self._holds and _WRITE.match(sql):
+                if not lock.acquire(timeout=SQLITE_LOCK_TIMEOUT_S):
+                    raise sqlite3.OperationalError("database is locked")
+                self._holds = True
+
+        def _after(self) -> None:
+            # A statement outside a transaction (DDL, or a failed write) ends its own.
+            if self._holds and not self.in_transaction:
+                self._release()
+
+        def _release(self) -> None:
+            self._holds = False
+            lock.release()
+
+        def commit(self) -> None:
+            try:
+                super().commit()
+            finally:
+                self._after()
+
+        def rollback(self) -> None:
+            try:
+                super().rollback()
+            finally:
+                self._after()
+
+        def close(self) -> None:
+            try:
+                super().close()
+            finally:
+                if self._holds:
+                    self._release()
+
+    return Connection
+
+
+#: A pooled PostgreSQL connection idle for longer than this is pinged before use.
+PING_AFTER_IDLE_S = 5.0
+
+
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        database = make_url(url).database
+        connect_args: dict[str, Any] = {"check_same_thread": False,
+                                        "timeout": SQLITE_LOCK_TIMEOUT_S}
+        if database and database != ":memory:" and not database.startswith("file:"):
+            connect_args["factory"] = _serialised_connection(_write_lock(database))
+        engine = create_engine(url, connect_args=connect_args)
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
@@ -61,7 +172,42 @@ def make_engine(url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    # No pool_pre_ping: it costs a round trip on every checkout (a GET is one query). A
+    # connection that has just been in use is alive, and when one dies under load SQLAlchemy
+    # invalidates the whole pool on the first disconnect error; the ping is kept for
+    # connections that sat idle, where a database restart would otherwise fail the first
+    # request after it.
+    engine = create_engine(url, pool_size=10, max_overflow=20)
+
+    @event.listens_for(engine, "checkin")
+    def _idle_from(_dbapi_conn, record) -> None:  # noqa: ANN001
+        record.info["idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _ping_if_idle(dbapi_conn, record, _proxy) -> None:  # noqa: ANN001
+        since = record.info.get("idle_since")
+        if since is None or time.monotonic() - since < PING_AFTER_IDLE_S:
+            return
+        try:
+            engine.dialect.do_ping(dbapi_conn)
+            dbapi_conn.rollback()  # the ping's SELECT opened a transaction
+        except Exception as exc:  # any failure: let the pool reconnect
+            raise DisconnectionError(f"idle connection failed its ping: {exc}") from exc
+
+    return engine
+
+
+def read_connection(engine: Engine) -> Connection:
+    """A connection for reads that need no transaction (use it in a ``with``).
+
+    On PostgreSQL in autocommit: the driver would otherwise send BEGIN before the query and
+    the pool a ROLLBACK after it, two more round trips for a request that is one SELECT (a
+    single statement reads one consistent snapshot on its own). SQLite's driver runs a
+    SELECT outside a transaction anyway."""
+    conn = engine.connect()
+    if engine.dialect.name == "postgresql":
+        conn.execution_options(isolation_level="AUTOCOMMIT")
+    return conn
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from datetime import UTC, datetime, timedelta
 
 import jwt
@@ -36,8 +38,27 @@ def create_token(user_id: int, key: str, minutes: int, kind: str = "access") -> 
     return jwt.encode(payload, key, algorithm=ALGORITHM)
 
 
+#: Tokens whose signature and claims have been verified: (token, key, kind) -> (user id, exp).
+#: Every authenticated request decodes its token (PyJWT: ~30 us of the ~0.5 ms a request
+#: costs), and a client sends the same token for hours. Only successes are kept and the
+#: expiry is checked on every use, so a cached token is accepted exactly when a fresh decode
+#: would accept it (the signature and iat/nbf cannot change; only exp depends on the time).
+_verified: dict[tuple[str, str, str], tuple[int, int]] = {}
+VERIFIED_CACHE_SIZE = 4096
+_verified_lock = threading.Lock()
+
+
 def decode_token(token: str, key: str, kind: str = "access") -> int | None:
     """The user id in a valid, unexpired token of the given kind, else None."""
+    cache_key = (token, key, kind)
+    hit = _verified.get(cache_key)
+    if hit is not None:
+        user_id, exp = hit
+        if exp <= time.time():  # PyJWT's rule: expired once exp <= now
+            with _verified_lock:
+                _verified.pop(cache_key, None)
+            return None
+        return user_id
     try:
         payload = jwt.decode(token, key, algorithms=[ALGORITHM],
                              options={"require": ["sub", "exp", "typ"]})
@@ -46,6 +67,11 @@ def decode_token(token: str, key: str, kind: str = "access") -> int | None:
     if payload.get("typ") != kind:
         return None
     try:
-        return int(payload["sub"])
+        user_id = int(payload["sub"])
     except (TypeError, ValueError):
         return None
+    with _verified_lock:  # a miss: rare, and iterating needs no concurrent insert
+        if len(_verified) >= VERIFIED_CACHE_SIZE:
+            del _verified[next(iter(_verified))]  # the oldest (dicts keep insertion order)
+        _verified[cache_key] = (user_id, int(payload["exp"]))
+    return user_id

@@ -5,16 +5,31 @@ from __future__ import annotations
 import re
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Request, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
 from fastapi.responses import PlainTextResponse
+from sqlalchemy.engine import Engine
 
 from core_fuzzy import formats
 from core_fuzzy.errors import FormatError
-from server.core.deps import CurrentUser, EditorUser, SessionDep, TokenFirstRoute, client_address
+from server.core.db import read_connection
+from server.core.deps import (
+    UNAUTHORIZED,
+    CurrentUser,
+    EditorActor,
+    EditorUser,
+    SessionDep,
+    TokenFirstRoute,
+    authenticates,
+    client_address,
+    in_thread,
+    oauth2,
+    user_id_for,
+)
 from server.core.schemas import (
     BODY_ERRORS,
     ERRORS,
     INVALID,
+    MAX_ID,
     IdPath,
     Invalid,
     Problem,
@@ -24,6 +39,7 @@ from server.core.schemas import (
 from server.patients.schemas import PatientOut
 from server.patients.service import get_visible
 from server.profiles import service
+from server.profiles.checker import checker
 from server.profiles.schemas import (
     ActivateRequest,
     CheckFailed,
@@ -61,22 +77,73 @@ def list_versions(patient_id: IdPath, user: CurrentUser, db: SessionDep) -> list
     return service.list_versions(db, get_visible(db, user, patient_id))
 
 
+# The two hot routes -- reading a version and saving one -- answer with the JSON bytes
+# (``profile_json``) and do their database work in as few thread-pool hand-offs as the order of
+# the answers allows: FastAPI resolves dependencies (401, 403) before it validates the path and
+# body (422), and the database work comes after both. ``response_model`` still documents them.
+
+
 @router.post("", response_model=ProfileOut, status_code=201, responses=SAVE_ERRORS)
-def create_version(patient_id: IdPath, data: ProfileCreate, user: EditorUser, db: SessionDep,
-                   request: Request) -> ProfileOut:
+async def create_version(patient_id: IdPath, data: ProfileCreate, actor: EditorActor,
+                         request: Request) -> Response:
     """Save a new version. Checks run first; warnings come back with the saved version."""
-    patient = get_visible(db, user, patient_id)
-    out = service.create_version(db, patient, data.base_version, data.reason, data.spec, user,
-                                 client_address(request))
-    db.commit()
-    return out
+    engine, address = request.app.state.engine, client_address(request)
+
+    def save() -> bytes:
+        with engine.connect() as conn:
+            saved = service.save_version(conn, actor, actor.role, patient_id,
+                                         data.base_version, data.reason, data.spec, address)
+            conn.commit()
+        return saved.response_json()
+
+    return Response(await in_thread("write", save), status_code=201,
+                    media_type="application/json")
+
+
+def _path_id(value: object) -> int | None:
+    """A raw path parameter as the id FastAPI will validate it to, when it plainly is one."""
+    if isinstance(value, int):
+        number = value
+    elif isinstance(value, str) and value.isascii() and value.isdigit():
+        number = int(value)
+    else:
+        return None
+    return number if 1 <= number <= MAX_ID else None
+
+
+def _read(engine: Engine, user_id: int, patient_id: int, version: int) -> service.VersionRead:
+    with read_connection(engine) as conn:
+        return service.read_version(conn, user_id, patient_id, version)
+
+
+@authenticates
+async def _read_for_request(
+        request: Request,
+        token: Annotated[str | None, Depends(oauth2)]) -> service.VersionRead:
+    """The user (401 if the token names no active user) and, in the same query, the patient
+    and version in the path, read before FastAPI has validated the path: authentication has
+    to come first (401 before a 422), and reading the version here too saves a second
+    thread-pool hand-off. A path this cannot read is read again once validated."""
+    user_id = user_id_for(request.app.state.settings, token)
+    checker.warm()  # so that the checks' child process is up by the first save
+    engine = request.app.state.engine
+    patient_id = _path_id(request.path_params.get("patient_id")) or 0
+    version = _path_id(request.path_params.get("version")) or 0
+    found = await in_thread("read", lambda: _read(engine, user_id, patient_id, version))
+    if not found.user_active:
+        raise UNAUTHORIZED
+    return found
 
 
 @router.get("/{version:int}", response_model=ProfileOut, responses=READ_ERRORS)
-def read_version(patient_id: IdPath, version: VersionPath, user: CurrentUser,
-                 db: SessionDep) -> ProfileOut:
-    patient = get_visible(db, user, patient_id)
-    return service.full(service.get_version(db, patient, version), patient)
+async def read_version(
+        patient_id: IdPath, version: VersionPath,
+        found: Annotated[service.VersionRead, Depends(_read_for_request)],
+        request: Request) -> Response:
+    if (found.patient_id, found.version) != (patient_id, version):
+        engine, user_id = request.app.state.engine, found.user_id
+        found = await in_thread("read", lambda: _read(engine, user_id, patient_id, version))
+    return Response(found.response_json(), media_type="application/json")
 
 
 @router.get("/{version:int}/diff/{other}", response_model=DiffOut, responses=READ_ERRORS)
