@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import TypeVar
 
 from viser import GuiFolderHandle, GuiTabGroupHandle, GuiTabHandle
 
@@ -17,21 +18,32 @@ log = logging.getLogger(__name__)
 CHOOSE = "— choose a patient —"
 #: At most this many patients are listed at once; the search narrows them.
 LISTED = 200
+V = TypeVar("V")
 
 
 class _Layout:
-    def __init__(self, ctx: ClientContext, headers: GuiFolderHandle,
-                 tabs: GuiTabGroupHandle) -> None:
+    def __init__(self, ctx: ClientContext, headers: GuiFolderHandle, tabs: GuiTabGroupHandle,
+                 views: list[View]) -> None:
         self._ctx = ctx
         self._headers = headers
         self._tabs = tabs
+        self._views = views
+        self._header_folders: dict[str, GuiFolderHandle] = {}
 
     def tab(self, title: str) -> GuiTabHandle:
         return self._tabs.add_tab(title)
 
     def header(self, title: str) -> GuiFolderHandle:
-        with self._headers:
-            return self._ctx.client.gui.add_folder(title)
+        # One folder per title: a later view adds to an earlier view's header (the session
+        # view puts "Try on device" into the profile's).
+        folder = self._header_folders.get(title)
+        if folder is None:
+            with self._headers:
+                folder = self._header_folders[title] = self._ctx.client.gui.add_folder(title)
+        return folder
+
+    def view(self, kind: type[V]) -> V | None:
+        return next((v for v in self._views if isinstance(v, kind)), None)
 
 
 class Workspace:
@@ -55,8 +67,10 @@ class Workspace:
         # A borderless group above the tabs, so views' always-visible folders sit there.
         headers = gui.add_folder(None)
         tabs = gui.add_tab_group()
-        layout = _Layout(ctx, headers, tabs)
-        self.views: list[View] = [factory(ctx, layout) for factory in views]
+        self.views: list[View] = []
+        layout = _Layout(ctx, headers, tabs, self.views)
+        for factory in views:
+            self.views.append(factory(ctx, layout))
         ctx.patients_changed.connect(self._created)
         with ctx.lock:
             self._list()

@@ -4,20 +4,23 @@ A view is built once per verified browser tab by a factory ``(ctx, layout) -> Vi
 its tabs (``layout.tab``), a folder above the tabs if it must stay in sight
 (``layout.header``) and
 scene nodes under its own prefix, and listens to the tab's signals (``ctx.patient_changed``,
-``ctx.profile_changed``, ...). The session views (session control, 3D arm, live plots,
-inference trace, experiments, review) join by adding their factories to the tuple given to
-``clinic_ui.mount(..., views=...)``; nothing else needs to change.
+``ctx.profile_changed``, ...). A view joins every tab by a line in ``DEFAULT_VIEWS``, or
+a deployment passes its own factories to ``clinic_ui.mount(..., views=...)``; nothing else
+needs to change.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 if TYPE_CHECKING:
     from viser import GuiFolderHandle, GuiTabHandle
 
     from clinic_ui.context import ClientContext
+
+V = TypeVar("V")
 
 
 class Layout(Protocol):
@@ -26,7 +29,14 @@ class Layout(Protocol):
     def tab(self, title: str) -> GuiTabHandle: ...
 
     def header(self, title: str) -> GuiFolderHandle:
-        """A folder above the tabs, always in sight (the profile draft; later the E-STOP)."""
+        """A folder above the tabs, always in sight (the profile draft); asking again for
+        a title returns the same folder, so a view can add to another's header."""
+        ...
+
+    def view(self, kind: type[V]) -> V | None:
+        """This tab's view of type ``kind`` (for views that work together, e.g. "Try on
+        device" reads the editor's draft); None if the tab has none. Ask when acting, not
+        while building: a view built later is not there yet."""
         ...
 
 
@@ -38,11 +48,20 @@ class View(Protocol):
 ViewFactory = Callable[["ClientContext", Layout], View]
 
 
-def default_views() -> tuple[ViewFactory, ...]:
-    """The views that need no device session: patient, rule and MF editors, versions."""
-    from clinic_ui.views.experiments import ExperimentsView
-    from clinic_ui.views.patients import PatientsView
-    from clinic_ui.views.tuner import TunerView
-    from clinic_ui.views.versions import VersionsView
+#: Every tab's views, in tab order, as "module:factory": adding a view is one line here.
+DEFAULT_VIEWS = (
+    "clinic_ui.views.patients:PatientsView",
+    "clinic_ui.views.tuner:TunerView",
+    "clinic_ui.views.versions:VersionsView",
+    "clinic_ui.views.session:SessionView",
+    "clinic_ui.views.experiments:ExperimentsView",
+)
 
-    return (PatientsView, TunerView, VersionsView, ExperimentsView)
+
+def default_views() -> tuple[ViewFactory, ...]:
+    """The factories DEFAULT_VIEWS names (imported now: viser only loads with the dashboard)."""
+    factories = []
+    for name in DEFAULT_VIEWS:
+        module, _, attr = name.partition(":")
+        factories.append(getattr(importlib.import_module(module), attr))
+    return tuple(factories)
