@@ -156,7 +156,7 @@ def test_serve_prints_a_one_time_password_that_logs_in(backend, request, tmp_pat
     seen: list[str] = []
     try:
         deadline = time.monotonic() + 60
-        _wait_for(lines, seen, rf"exotune API on http://127\.0\.0\.1:{port}", deadline)
+        _wait_for(lines, seen, rf"exotune on http://127\.0\.0\.1:{port}/ ", deadline)
         if password is None:
             password = _wait_for(lines, seen, r"one-time password \(shown only now\): (\S+)",
                                  deadline).group(1)

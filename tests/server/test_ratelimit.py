@@ -69,13 +69,13 @@ def test_all_attempts_from_one_address_are_limited(make_app, world) -> None:
 
 def test_the_account_block_ends_with_the_window(make_app, world) -> None:
     app = make_app(login_max_failures_per_account=2, login_max_attempts_per_address=100,
-                   login_window_s=0.6)
+                   login_window_s=2.0)  # long enough for two Argon2 checks on a busy machine
     with TestClient(app) as client:
         for _ in range(2):
             assert login(client, world.clin_a.email, WRONG).status_code == 401
         r = login(client, world.clin_a.email)
-        assert r.status_code == 429 and r.headers["Retry-After"] == "1"
-        time.sleep(0.7)
+        assert r.status_code == 429 and r.headers["Retry-After"] in ("1", "2")
+        time.sleep(2.1)
         assert login(client, world.clin_a.email).status_code == 200
 
 

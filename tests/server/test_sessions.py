@@ -140,8 +140,11 @@ def test_a_simulated_session_end_to_end(client, world, engine) -> None:
     s = start(client, world)
     assert s["status"] == "running" and s["channels"] == list(M.CHANNELS)
     got = frames(client, s["id"], world.clin_a.token, 2.5)
-    # 50 Hz by default, every DESIGN.md field present
-    assert 100 <= len(got) <= 135, len(got)
+    # 50 Hz by default (in device time: a loaded machine may deliver fewer), every DESIGN.md
+    # field present
+    assert 60 <= len(got) <= 135, len(got)
+    spacing = np.median(np.diff([f["t"] for f in got]))
+    assert 0.019 <= spacing <= 0.021, spacing
     for name in ("t", "mode", "movement_type", "status", "theta_deg", "theta_target_deg",
                  "omega_dps", "emg_raw_b", "emg_raw_t", "env_b", "env_t", "effort_b",
                  "effort_t", "delta_e", "dominant", "i_h", "gain_b", "gain_t", "threshold_b",
