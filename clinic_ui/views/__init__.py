@@ -55,6 +55,7 @@ DEFAULT_VIEWS = (
     "clinic_ui.views.versions:VersionsView",
     "clinic_ui.views.session:SessionView",
     "clinic_ui.views.experiments:ExperimentsView",
+    "clinic_ui.views.review:ReviewView",
 )
 
 
