@@ -297,7 +297,9 @@ class Player:
             self.replay.rewind()
 
     def close(self) -> None:
-        self._closed = True
+        """Stop for good; returns once no hand-over is under way, so the sink can go."""
+        with self.lock:
+            self._closed = True
         self._wake.set()
 
     def tick(self) -> bool:

@@ -142,10 +142,15 @@ class ExperimentsView:
         wanted = self._viewed if self._viewed in self.versions.values() else active
         pick = next((k for k, v in self.versions.items() if v == wanted), labels[0])
         self.version.options = self.version_a.options = self.version_b.options = labels
-        self.version.value = self.version_b.value = pick
-        # A: the version before the one shown, so the pair differs when it can.
-        older = [k for k, v in self.versions.items() if v < self.versions.get(pick, 0)]
-        self.version_a.value = older[0] if older else labels[-1]
+        self.version.value = pick
+        # A pair that differs when it can: A the active version (the baseline), B the one
+        # in the editor, else the newest other.
+        label_of = {v: k for k, v in self.versions.items()}
+        a = active if active in label_of else self.versions.get(pick)
+        others = [v for v in self.versions.values() if v != a]  # newest first
+        b = self._viewed if self._viewed in others else others[0] if others else a
+        self.version_a.value = label_of.get(a, labels[0]) if a is not None else labels[0]
+        self.version_b.value = label_of.get(b, labels[0]) if b is not None else labels[0]
         has = bool(self.versions)
         self.run.disabled = self.run_both.disabled = not has
         if patient is None:

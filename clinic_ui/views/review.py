@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from datetime import datetime
 
 from sqlalchemy import select
@@ -231,7 +232,7 @@ class ReviewView:
 
     def _show_position(self, replay: Replay, force: bool = False) -> None:
         """The replay's place (called by the player's thread after each hand-over)."""
-        now = self.player.clock() if self.player is not None else 0.0
+        now = time.monotonic()  # the player's clock
         with self._readout_lock:
             if not force and replay.playing and now - self._shown_at < READOUT_S:
                 return
