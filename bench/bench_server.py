@@ -15,6 +15,11 @@ Besides latency, each row gives the server process's CPU time per request (user 
 from /proc): unlike latency it is meaningful on a busy machine.
 
     .venv/bin/python bench/bench_server.py [--postgres URL] [--rate 200] [--seconds 10]
+        [--phases get,save,check,mixed] [--backends sqlite,postgresql] [--mixed-saves 0.1]
+
+Phases: GET of a version; saves changing a device setting (checks answered by the cache);
+saves changing a controller (1,000 distinct controllers cycling through the 512-entry cache:
+every save runs the checks); a mixed load (by default 10% saves), beyond the issue's targets.
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ PASSWORD = "bench-password-0123456789"
 WARMUP = 100
 #: Connections the generator may open; a request waits for one only past this many in flight.
 MAX_CONNECTIONS = 256
+#: uvicorn closes a keep-alive connection idle for 5 s; the generator reuses one idle for less.
+KEEP_ALIVE_S = 4.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -134,7 +141,7 @@ class Http:
     def __init__(self, host: str, port: int, token: str) -> None:
         self.host, self.port = host, port
         self.head = (f"Host: {host}:{port}\r\nAuthorization: Bearer {token}\r\n").encode()
-        self.idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self.idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter, float]] = []
         self.open = 0
         self.freed = asyncio.Condition()
 
@@ -150,10 +157,18 @@ class Http:
         writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return reader, writer
 
-    async def _take(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    async def _take(self, fresh: bool = False
+                    ) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         while True:
-            if self.idle:
-                return self.idle.pop()
+            while self.idle and not fresh:
+                reader, writer, used = self.idle.pop()
+                if time.monotonic() - used < KEEP_ALIVE_S:
+                    return reader, writer
+                writer.close()  # the server may be closing it right now
+                self.open -= 1
+            if self.open >= MAX_CONNECTIONS and self.idle:  # room for a fresh one
+                self.idle.pop(0)[1].close()
+                self.open -= 1
             if self.open < MAX_CONNECTIONS:
                 self.open += 1
                 try:
@@ -168,7 +183,7 @@ class Http:
         if conn is None:
             self.open -= 1
         else:
-            self.idle.append(conn)
+            self.idle.append((*conn, time.monotonic()))
         async with self.freed:
             self.freed.notify()
 
@@ -176,13 +191,13 @@ class Http:
         """Open ``n`` connections before a phase, as a steady client would have them."""
         while self.open < n:
             self.open += 1
-            self.idle.append(await self._connect())
+            self.idle.append((*await self._connect(), time.monotonic()))
 
     async def send(self, request: bytes) -> tuple[int, bytes]:
         """(status, body); status 0 if the request failed twice (a keep-alive connection the
         server closed is retried once on a new one)."""
-        for _attempt in range(2):
-            conn = await self._take()
+        for attempt in range(2):
+            conn = await self._take(fresh=attempt > 0)
             reader, writer = conn
             try:
                 writer.write(request)
@@ -204,7 +219,7 @@ class Http:
         return 0, b""
 
     def close(self) -> None:
-        for _, writer in self.idle:
+        for _, writer, _used in self.idle:
             writer.close()
 
 
