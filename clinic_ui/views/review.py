@@ -63,7 +63,7 @@ class ReviewView:
         self._readout_lock = threading.Lock()
         with layout.tab("Review"):
             self.intro = gui.add_markdown("Pick a patient above.")
-            self.session = gui.add_dropdown("Session", (NONE,))
+            self.session = gui.add_dropdown("Recorded session", (NONE,))
             self.refresh = gui.add_button("Refresh the list", icon="refresh", color="gray")
             self.details = gui.add_markdown("")
             with gui.add_folder("Replay"):

@@ -277,7 +277,8 @@ def _position(page: Any) -> tuple[float, float, str, str]:
 def test_a_recorded_session_replays_at_1x_and_4x_and_exports_edf(served, page, tmp_path):
     running, _, sid = served
     _open(page, running.url, "ot@ui.test")
-    assert uikit.dropdown_value(page.locator("body"), "Session").startswith(f"#{sid} · stopped")
+    picked = uikit.dropdown_value(page.locator("body"), "Recorded session")
+    assert picked.startswith(f"#{sid} · stopped"), picked
     page.get_by_text(f"Session #{sid}", exact=False).wait_for()
     page.get_by_text("End reason: stopped by ot@ui.test").wait_for()
 
@@ -372,7 +373,7 @@ def test_a_recorded_session_replays_at_1x_and_4x_and_exports_edf(served, page, t
 def test_a_viewer_replays_and_exports(served, page):
     running, _, sid = served
     _open(page, running.url, "viewer@ui.test")
-    assert uikit.dropdown_value(page.locator("body"), "Session").startswith(f"#{sid} · ")
+    assert uikit.dropdown_value(page.locator("body"), "Recorded session").startswith(f"#{sid} · ")
     _press(page, "4x")
     page.get_by_text("· 4x · finished").wait_for()
     page.get_by_text("Export the recording", exact=True).click()
