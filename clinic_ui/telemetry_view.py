@@ -157,29 +157,42 @@ class TelemetryView:
         #: How many frames came in and how many times the tab was redrawn (for benchmarks).
         self.frames_in = 0
         self.renders = 0
+        self._plot_height = plot_height
         gui = client.gui
-        self.readout = gui.add_markdown("*Waiting for telemetry…*")
-        self.plots: list[viser.GuiUplotHandle] = []
-        empty = np.array([0.0, self.window_s])
-        nan2 = np.full(2, np.nan)
-        for spec in PLOTS:
-            series: list[dict[str, Any]] = [{"label": "t (s)"}]
-            for s in spec.series:
-                series.append({"label": s.label, "stroke": s.color, "width": 1.5,
-                               "points": {"show": False},
-                               **({"dash": [5, 4]} if s.dashed else {})})
-            series.append({"label": "events", "stroke": EVENT, "width": 1.0,
-                           "dash": [2, 3], "scale": "ev", "points": {"show": False}})
-            y = {"range": list(spec.y_range or (0.0, 1.0))}
-            self.plots.append(gui.add_uplot(
-                (empty, *(nan2 for _ in spec.series), nan2), tuple(series),  # type: ignore[arg-type]
-                title=spec.title, scales={"x": {"time": False}, "y": y,
-                                          "ev": {"range": [0.0, 1.0]}},
-                axes=({"size": 30}, {"size": 46}), legend={"live": False},
-                height=plot_height))
-        self.events_md = gui.add_markdown("", visible=False)
+        # A borderless box holds the view's GUI, so a plot can be rebuilt in its place from
+        # the reader's thread (viser's container context is per thread).
+        self.box = gui.add_folder(None)
+        with self.box:
+            self.readout = gui.add_markdown("*Waiting for telemetry…*")
+            self.plots: list[viser.GuiUplotHandle] = [self._make_plot(spec, spec.y_range)
+                                                      for spec in PLOTS]
+            self.events_md = gui.add_markdown("", visible=False)
         self.arm = ArmModel(client.scene, f"{prefix}/arm", position=arm_position,
                             scale=arm_scale)
+
+    def _make_plot(self, spec: PlotSpec, y_range: tuple[float, float] | None,
+                   order: float | None = None,
+                   data: tuple[np.ndarray, ...] | None = None) -> viser.GuiUplotHandle:
+        series: list[dict[str, Any]] = [{"label": "s (0 = now)"}]
+        for s in spec.series:
+            series.append({"label": s.label, "stroke": s.color, "width": 1.5,
+                           "points": {"show": False},
+                           **({"dash": [5, 4]} if s.dashed else {})})
+        series.append({"label": "events", "stroke": EVENT, "width": 1.0, "dash": [2, 3],
+                       "scale": "ev", "points": {"show": False}})
+        if data is None:
+            nan2 = np.full(2, np.nan)
+            data = (np.array([-self.window_s, 0.0]), *(nan2 for _ in spec.series), nan2)
+        # Time runs from -window to 0 (now) on a fixed axis: viser's uPlot keeps a fixed x
+        # range across data pushes, whereas an axis following absolute time goes by its
+        # zoom bookkeeping, which drifts off the data whenever the chart is hidden a while.
+        return self.client.gui.add_uplot(
+            data, tuple(series),  # type: ignore[arg-type]
+            title=spec.title, scales={"x": {"time": False, "range": [-self.window_s, 0.0]},
+                                      "y": {"range": list(y_range or (0.0, 1.0))},
+                                      "ev": {"range": [0.0, 1.0]}},
+            axes=({"size": 30}, {"size": 46}), legend={"live": False},
+            height=self._plot_height, order=order)
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -219,15 +232,14 @@ class TelemetryView:
             self.readout.content = "*Waiting for telemetry…*"
             self.events_md.content = ""
             self.events_md.visible = False
-            empty = np.array([0.0, self.window_s])
+            empty = np.array([-self.window_s, 0.0])
             nan2 = np.full(2, np.nan)
             for plot in self.plots:
                 plot.data = (empty, *(nan2 for _ in plot.data[1:]))
 
     def remove(self) -> None:
         with self._lock:
-            for handle in (self.readout, *self.plots, self.events_md):
-                handle.remove()
+            self.box.remove()
             self.arm.remove()
 
     # --- internals ---------------------------------------------------------------------------
@@ -290,7 +302,7 @@ class TelemetryView:
             data = np.insert(data, at, filler, axis=1)
             events = np.insert(events, at, np.tile([_EVENT_BELOW, _EVENT_TOP, _EVENT_BELOW],
                                                    len(times)))
-        x = data[_COL["t"]]
+        x = data[_COL["t"]] - now
         self._fit_envelopes(data)
         for plot, spec in zip(self.plots, PLOTS, strict=True):
             plot.data = (x, *(data[_COL[s.field]] for s in spec.series), events)
@@ -312,8 +324,13 @@ class TelemetryView:
             top = _nice_ceiling(peak * 1.15)
             if top != self._env_top:
                 self._env_top = top
-                plot = self.plots[0]
-                plot.scales = {**(plot.scales or {}), "y": {"range": [0.0, top]}}
+                # A new chart, not new scales: viser's uPlot keeps its x zoom across data
+                # pushes, and a chart rebuilt for changed scales comes back zoomed wrongly.
+                old = self.plots[0]
+                with self.box:
+                    self.plots[0] = self._make_plot(PLOTS[0], (0.0, top), order=old.order,
+                                                    data=old.data)
+                old.remove()
 
     def _draw_events(self) -> None:
         recent = self._events[-6:]

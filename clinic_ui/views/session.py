@@ -334,6 +334,7 @@ class SessionView:
     def _run(self) -> None:
         period = 1.0 / RATE_HZ
         next_lookup = next_state = next_events = 0.0
+        tick = time.monotonic()
         while not (self._closed.is_set() or self.ctx.closed):
             began = time.monotonic()
             try:
@@ -353,10 +354,14 @@ class SessionView:
                             next_state = began + STATE_S
             except Exception:  # a bad frame or a closed client must not end the thread
                 log.exception("session view: update failed")
-            wait = (period if self._attached is not None else LOOKUP_S) - (
-                time.monotonic() - began)
-            if wait > 0:
-                self._wake.wait(wait)
+            # An even schedule (a late wake-up shortens the next wait), never a burst: after
+            # a stall of more than a period the schedule starts afresh.
+            tick += period if self._attached is not None else LOOKUP_S
+            now = time.monotonic()
+            if tick < now - period:
+                tick = now
+            if tick > now and self._wake.wait(tick - now):
+                tick = time.monotonic()  # woken (a patient picked, a start): act now
 
     def _pump(self, att: _Attached) -> None:
         items = att.sub.take()

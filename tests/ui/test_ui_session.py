@@ -28,10 +28,13 @@ TIMEOUT_MS = 20_000
 #: The guided calibration takes 9 s of wall-clock time (3 phases of 3 s).
 CALIBRATION_MS = 30_000
 
+#: Each uPlot chart's title, x range, newest values and a digest of all its values.
 PLOTS_JS = """() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(u => {
-    const c = u.chart, x = c.data[0];
-    return {title: c.root.querySelector('.u-title')?.textContent ?? '',
-            n: x.length, last_t: x[x.length - 1],
+    const c = u.chart;
+    let digest = 0;
+    for (const s of c.data.slice(1)) for (const v of s) if (Number.isFinite(v)) digest += v;
+    return {title: c.root.querySelector('.u-title')?.textContent ?? '', digest,
+            x: [c.scales.x.min, c.scales.x.max],
             last: c.data.slice(1).map(s => s[s.length - 1])};
 })"""
 
@@ -152,8 +155,18 @@ def test_clinician_runs_a_simulated_session(served, page):
     assert set(before) >= {"Efforts and ΔE (%)", "Gains", "Elbow angle (°)", "Intention I_h",
                            "Pad pressures (V)"} and len(before) == 6
     for title, plot in after.items():
-        assert plot["last_t"] > before[title]["last_t"] + 2.0, title  # the window slides
+        assert plot["digest"] != before[title]["digest"], title  # the window slides on
+        assert plot["x"] == [-20.0, 0.0], title  # seconds before now, on a fixed axis
     assert after["Elbow angle (°)"]["last"][0] != before["Elbow angle (°)"]["last"][0]
+    # Hidden for a while (another tab of the live panel), the plots still follow.
+    page.get_by_role("tab", name="Inference").click()
+    page.get_by_text(re.compile(r"^Dominant muscle (bicep|tricep)")).wait_for()
+    page.wait_for_timeout(2500)
+    page.get_by_role("tab", name="Signals").click()
+    page.wait_for_timeout(1000)
+    again = _plots(page)
+    for title, plot in again.items():
+        assert plot["x"] == [-20.0, 0.0] and plot["digest"] != after[title]["digest"], title
     assert after["Efforts and ΔE (%)"]["last"][3] == 10.0  # the sensitive threshold line
     assert "session started · ot@ui.test" in page.locator("p", has_text="Events").inner_text()
 

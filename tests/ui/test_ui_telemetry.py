@@ -62,10 +62,10 @@ def test_push_keeps_one_point_per_plot_period_and_draws_once(server):
     view.push([frame(i * 0.01) for i in range(3001)])  # 30 s at 100 Hz in one batch
     assert view.renders == 1 and view.frames_in == 3001
     x, theta = series(view, "Elbow angle", "elbow")
-    # The last 10 s at 25 Hz, time ordered, ending at the newest kept point.
-    assert x[0] == pytest.approx(20.0, abs=0.05) and x[-1] == pytest.approx(30.0, abs=0.05)
+    # The last 10 s at 25 Hz, time ordered, in seconds before the newest frame (t = 30 s).
+    assert x[0] == pytest.approx(-10.0, abs=0.05) and x[-1] == pytest.approx(0.0, abs=0.05)
     assert len(x) == pytest.approx(251, abs=2) and np.all(np.diff(x) > 0)
-    assert theta[-1] == pytest.approx(40.0 + 30.0 * math.sin(x[-1]))
+    assert theta[-1] == pytest.approx(40.0 + 30.0 * math.sin(30.0 + x[-1]))
     # The arm and the readout show the newest frame.
     assert "elbow **" + f"{40.0 + 30.0 * math.sin(30.0):.1f}°" in view.readout.content
     w, _, y, _ = view.arm.joint.wxyz
@@ -90,8 +90,9 @@ def test_time_going_back_starts_the_plots_afresh(server):
     view = TelemetryView(server, window_s=10.0, prefix="/t3")
     view.push([frame(100 + i * 0.04) for i in range(100)])
     view.push([frame(i * 0.04) for i in range(10)])
-    x, _ = series(view, "Gains", "G bicep")
-    assert np.nanmax(x) < 1.0 and x[0] == pytest.approx(0.36 - 10.0)  # padded window
+    x, gain = series(view, "Gains", "G bicep")
+    assert x[0] == pytest.approx(-10.0) and np.isnan(gain[0])  # the window, padded
+    assert len(x) == 11 and x[1] == pytest.approx(-0.36)  # the 10 new points only
     view.remove()
 
 
@@ -104,7 +105,8 @@ def test_events_are_vertical_lines_and_a_list(server):
     for plot in view.plots:
         x, ev = plot.data[0], plot.data[-1]
         at = np.isfinite(ev)
-        assert list(x[at]) == [14.0] * 3 + [16.5] * 3  # three points per event, same time
+        # Three points per event at its time (the newest frame is t = 20 s).
+        assert list(x[at]) == pytest.approx([-6.0] * 3 + [-3.5] * 3)
         assert list(ev[at]) == [-1.0, 1.0, -1.0] * 2  # below the plot, top, below again
         assert np.all(np.diff(x) >= 0)
     assert "E-STOP · viewer@ui.test" in view.events_md.content and view.events_md.visible
