@@ -89,13 +89,13 @@ def test_cookie_signature_refuses_tampering():
 
 
 def test_tickets_redeem_once_and_expire():
-    tickets = Tickets(b"t" * 32, ttl_s=0.5)
+    tickets = Tickets(b"t" * 32, ttl_s=2.0)  # exp is whole seconds: 0.5 s could be 0
     token = tickets.issue("sid-1", 3)
     ticket = tickets.redeem(token)
     assert ticket is not None and (ticket.sid, ticket.user_id) == ("sid-1", 3)
     assert tickets.redeem(token) is None  # single use
     late = tickets.issue("sid-1", 3)
-    time.sleep(0.6)
+    time.sleep(2.1)
     assert tickets.redeem(late) is None
     assert Tickets(b"x" * 32, 30).redeem(tickets.issue("s", 1)) is None  # another key
     assert tickets.redeem("not a ticket") is None and tickets.redeem(None) is None
