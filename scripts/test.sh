@@ -19,12 +19,23 @@ else
     echo "not root: the browser tests run only if /usr/bin/chromium is installed" >&2
 fi
 .venv/bin/ruff check .
-set +e
-.venv/bin/python -m pytest "$@"
-code=$?
-set -e
-if [ "$code" -eq 5 ]; then
-    echo "pytest collected no tests: that is a failure" >&2
-    exit 1
+run_pytest() {
+    set +e
+    .venv/bin/python -m pytest "$@"
+    local code=$?
+    set -e
+    if [ "$code" -eq 5 ]; then
+        echo "pytest collected no tests: that is a failure" >&2
+        return 1
+    fi
+    return "$code"
+}
+# The browser tests run in a process of their own: after the server suite's hundreds of
+# apps, sessions and real-time loops in one process, their Playwright waits timed out, while
+# alone they pass.
+if [ "$#" -eq 0 ] || [ "$*" = "-q" ]; then
+    run_pytest "$@" --ignore=tests/ui
+    run_pytest "$@" tests/ui
+else
+    run_pytest "$@"
 fi
-exit "$code"
