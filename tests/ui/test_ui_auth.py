@@ -185,6 +185,12 @@ def test_login_sets_a_strict_httponly_cookie_and_is_audited(app):
         assert page.headers["cache-control"] == "no-store"
         with client.websocket_connect("/ui", subprotocols=["viser-v1.1.1"]) as ws:
             assert ws.accepted_subprotocol == "viser-v1.1.1"
+            assert ws.receive_bytes()  # viser's scene, through the proxy
+            # The server ends the websocket (a logout) before the client leaves: leaving
+            # first races the test client's cancel against the proxy's close handshake.
+            client.post("/logout", follow_redirects=False)
+            with pytest.raises(WebSocketDisconnect):
+                _drain(ws)
     entries = _audit(app, "auth.login")
     assert [(e.actor_email, e.target) for e in entries] == [("ot@ui.test", "dashboard")]
 

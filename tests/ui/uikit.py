@@ -144,14 +144,52 @@ def _xpath_literal(text: str) -> str:
     return f"'{text}'" if "'" not in text else f'"{text}"'
 
 
-def choose(page: Any, scope: Any, label: str, option: str) -> None:
-    """Pick ``option`` in the dropdown labelled ``label``."""
+#: How long one click waits for a dropdown to open before clicking again.
+OPEN_WAIT_MS = 3_000
+
+
+def open_dropdown(page: Any, scope: Any, label: str, timeout_ms: float = 30_000) -> None:
+    """Click the dropdown labelled ``label`` until its list is open."""
     # force: Playwright's stability check waits for two equal animation frames, and frames
     # come slowly while software WebGL draws the scene; the elements are there and visible.
-    field_row(scope, label).locator("input").first.click(force=True)
-    choice = page.get_by_role("option", name=option, exact=True)
-    choice.wait_for()
-    choice.click(force=True)
+    # A forced click lands where the input was a moment ago: while viser is still laying the
+    # panel out it can miss, so it is repeated (bounded) until the list shows.
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    listbox = page.get_by_role("listbox").filter(visible=True)
+    deadline = time.monotonic() + timeout_ms / 1e3
+    while True:
+        field_row(scope, label).locator("input").first.click(force=True)
+        try:
+            listbox.first.wait_for(timeout=OPEN_WAIT_MS)
+            return
+        except PlaywrightTimeout:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the dropdown {label!r} did not open") from None
+
+
+def choose(page: Any, scope: Any, label: str, option: str, tries: int = 4) -> None:
+    """Pick ``option`` in the dropdown labelled ``label``, and see it picked."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    value = field_row(scope, label).locator("input").first
+    for _ in range(tries):
+        open_dropdown(page, scope, label)
+        choice = page.get_by_role("option", name=option, exact=True)
+        choice.wait_for()
+        choice.click(force=True)  # forced (see open_dropdown), so it can miss the same way
+        # The locator is resolved afresh each time: picking can rebuild the panel.
+        until = time.monotonic() + OPEN_WAIT_MS / 1e3
+        while time.monotonic() < until:
+            try:
+                if value.input_value(timeout=OPEN_WAIT_MS) == option:
+                    return
+            except PlaywrightTimeout:
+                pass
+            page.wait_for_timeout(100)
+        page.keyboard.press("Escape")
+    raise AssertionError(f"{option!r} could not be picked in the dropdown {label!r}; it shows "
+                         f"{value.input_value()!r}")
 
 
 def dropdown_value(scope: Any, label: str) -> str:
@@ -169,7 +207,7 @@ def login(page: Any, url: str, email: str, password: str = PASSWORD) -> None:
 
 
 def dropdown_options(page: Any, scope: Any, label: str) -> list[str]:
-    field_row(scope, label).locator("input").first.click(force=True)
+    open_dropdown(page, scope, label)
     options = page.get_by_role("option")
     options.first.wait_for()
     names = [o.inner_text().strip() for o in options.all()]
