@@ -3,14 +3,17 @@ window, fed telemetry frames (DESIGN.md "Telemetry frame") in batches.
 
 The caller decides the pace: a live session's reader calls ``push`` at most ~30 times a
 second with every frame since its last call (``Subscription.take``); a replay calls it with
-the frames of each tick. ``push`` keeps one point per 1/``plot_hz`` of device time for the
-plots (the arm and the readout show the newest frame), so a producer publishing as fast as it
-can costs the dashboard a dictionary lookup per surplus frame and nothing more."""
+the frames of each tick. Each ``push`` moves the arm and the readout to the newest frame; the
+plots, which carry the whole window (most of the bytes sent), are redrawn at most
+``plot_refresh_hz`` times a second. ``push`` keeps one plot point per 1/``plot_hz`` of device
+time, so a producer publishing as fast as it can costs the dashboard a dictionary lookup per
+surplus frame and nothing more."""
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -134,16 +137,21 @@ class TelemetryView:
     (the plots and readout) and scene (the arm under ``prefix``)."""
 
     def __init__(self, client: viser.ClientHandle, *, window_s: float = 20.0,
-                 plot_hz: float = 25.0, prefix: str = "/telemetry",
+                 plot_hz: float = 20.0, plot_refresh_hz: float = 20.0,
+                 prefix: str = "/telemetry",
                  arm_position: tuple[float, float, float] = (0.0, -0.45, 0.55),
                  arm_scale: float = 1.6, plot_height: int = 118) -> None:
         if not (1.0 <= window_s <= 120.0 and math.isfinite(window_s)):
             raise ValueError(f"window_s must be within 1-120 s, got {window_s!r}")
         if not (1.0 <= plot_hz <= 200.0):
             raise ValueError(f"plot_hz must be within 1-200, got {plot_hz!r}")
+        if not (1.0 <= plot_refresh_hz <= 60.0):
+            raise ValueError(f"plot_refresh_hz must be within 1-60, got {plot_refresh_hz!r}")
         self.client = client
         self.window_s = float(window_s)
         self._dt = 1.0 / plot_hz
+        self._plot_period = 1.0 / plot_refresh_hz
+        self._plots_drawn = -math.inf
         self._lock = threading.Lock()
         self._ring = _Ring(math.ceil(window_s * plot_hz) + 2)
         self._next_t = -math.inf
@@ -192,12 +200,14 @@ class TelemetryView:
                                       "y": {"range": list(y_range or (0.0, 1.0))},
                                       "ev": {"range": [0.0, 1.0]}},
             axes=({"size": 30}, {"size": 46}), legend={"live": False},
+            padding=(10, 16, 0, 0),  # room for the top tick label under the title
             height=self._plot_height, order=order)
 
     # --- feeding -----------------------------------------------------------------------------
 
     def push(self, frames: Sequence[Mapping[str, Any]]) -> None:
-        """Take ``frames`` (in time order) and redraw once."""
+        """Take ``frames`` (in time order) and redraw once (the plots if their refresh is
+        due)."""
         if not frames:
             return
         with self._lock:
@@ -205,6 +215,11 @@ class TelemetryView:
                 self._ingest(frame)
             self.frames_in += len(frames)
             self._render()
+
+    def refresh(self) -> None:
+        """Redraw now, plots included (e.g. when a replay pauses)."""
+        with self._lock:
+            self._render(force=True)
 
     def add_event(self, t: float, label: str) -> None:
         """An event (setting change, e-stop, marker, ...) at device time ``t``: a line on
@@ -217,7 +232,7 @@ class TelemetryView:
             del self._events[:-200]
             self._dirty_plots = self._dirty_events = True
             if self.latest is not None:
-                self._render()
+                self._render(force=True)
 
     def reset(self) -> None:
         """Forget every frame and event (a new session, a replay from the start)."""
@@ -270,14 +285,17 @@ class TelemetryView:
         self._ring.append(row)
         self._dirty_plots = True
 
-    def _render(self) -> None:
+    def _render(self, force: bool = False) -> None:
         frame = self.latest
         if frame is None:
             return
+        now = time.monotonic()
         with self.client.atomic():
             self.arm.update(frame)
             self.readout.content = _readout(frame, self.arm.fighting)
-            if self._dirty_plots and self._last_t is not None:
+            if self._dirty_plots and self._last_t is not None and (
+                    force or now - self._plots_drawn >= self._plot_period * 0.9):
+                self._plots_drawn = now
                 self._draw_plots(self._last_t)
             if self._dirty_events:
                 self._draw_events()

@@ -169,7 +169,7 @@ class SessionView:
             self.prompt = gui.add_markdown("", visible=False)
             self.prompt_bar = gui.add_progress_bar(0.0, visible=False, color="teal")
             self.tried_md = gui.add_markdown("", visible=False)
-        self.safety.float(x=-14, y=14, width=380, height=190)
+        self.safety.float(x=-14, y=14, width=380, height=225)
 
         self.live_panel = gui.add_panel(visible=False)
         from clinic_ui.views.tuner import SCENE_X

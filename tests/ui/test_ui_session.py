@@ -1,13 +1,21 @@
-"""Live sessions in headless Debian Chromium: a clinician starts a simulated session and sees
+"""Live sessions in headless Debian Chromium: the first run (`exotune serve`, the printed
+password, the demo patient, a simulated arm tuned live within a minute); a clinician starts a
+simulated session and sees
 the elbow and the plots move, e-stops it (standby, as the REST API and the audit log say),
 resumes, changes a setting and sees its event, calibrates, tries an edited profile on the
 device without saving it, and stops; a viewer watches and may only press E-STOP."""
 
 from __future__ import annotations
 
+import os
+import queue
 import re
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -278,3 +286,80 @@ def test_viewer_watches_and_may_only_e_stop(served, page):
     assert [e.actor_email for e in _audit(app, "session.estop", row.id)] == ["viewer@ui.test"]
     resume = page.get_by_role("button", name="Resume")
     assert resume.count() == 0 or not resume.first.is_visible()
+
+
+def _serve(tmp: Path) -> tuple[subprocess.Popen[str], queue.Queue[str]]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")}
+    env.update(EXOTUNE_DATA_DIR=str(tmp / "data"), EXOTUNE_PORT=str(uikit.free_port()),
+               EXOTUNE_HOST="127.0.0.1", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env,
+                            cwd=str(Path(__file__).resolve().parents[2]), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line)
+
+    threading.Thread(target=read, daemon=True).start()
+    return proc, lines
+
+
+def _printed(lines: queue.Queue[str], pattern: str, seen: list[str],
+             deadline: float) -> re.Match[str]:
+    while time.monotonic() < deadline:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        seen.append(line)
+        if match := re.search(pattern, line):
+            return match
+    raise AssertionError(f"{pattern!r} not printed; the server said:\n{''.join(seen)}")
+
+
+def test_first_run_a_simulated_arm_tuned_live_within_a_minute(browser, tmp_path):
+    """The issue's "Done when": the printed URL and password, the demo patient there, a
+    simulated session in a couple of clicks, the arm moving and the gains being tuned."""
+    proc, lines = _serve(tmp_path)
+    seen: list[str] = []
+    context = browser.new_context(viewport={"width": 1440, "height": 1000})
+    try:
+        deadline = time.monotonic() + 90  # migrations and the numba cache on a fresh start
+        url = _printed(lines, r"exotune on (http://127\.0\.0\.1:\d+)/ ", seen,
+                       deadline).group(1)
+        password = _printed(lines, r"one-time password \(shown only now\): (\S+)", seen,
+                            deadline).group(1)
+        _printed(lines, r"Uvicorn running on", seen, deadline)
+        page = context.new_page()
+        page.set_default_timeout(TIMEOUT_MS)
+        began = time.monotonic()
+        page.goto(url + "/")
+        page.fill("#email", "admin@exotune.local")
+        page.fill("#password", password)
+        page.click("button[type=submit]")
+        page.get_by_text("exotune ·").wait_for()
+        _pick(page, "DEMO-001")
+        page.get_by_role("tab", name="Session", exact=True).click()
+        page.get_by_role("button", name="Start session").click()
+        page.get_by_role("button", name="E-STOP").wait_for(timeout=45_000)
+        page.locator("p", has_text=re.compile(r"· elbow ")).wait_for()
+        readings = []
+        while time.monotonic() - began < 60 and len(readings) < 20:
+            text = _readout(page)
+            readings.append((float(re.search(r"elbow (-?\d+\.\d)°", text).group(1)),
+                             float(re.search(r"G bicep (\d+\.\d+)", text).group(1))))
+            page.wait_for_timeout(400)
+        elapsed = time.monotonic() - began
+        angles, gains = zip(*readings, strict=True)
+        assert max(angles) - min(angles) > 2.0, readings  # the arm moves
+        assert len(set(gains)) > 3, readings  # the tuner changes the bicep gain
+        assert elapsed < 60, f"{elapsed:.0f} s from the login page to a tuned arm"
+    finally:
+        context.close()
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()

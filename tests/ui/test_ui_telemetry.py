@@ -73,6 +73,21 @@ def test_push_keeps_one_point_per_plot_period_and_draws_once(server):
     view.remove()
 
 
+def test_plots_refresh_at_most_at_their_rate_the_readout_every_push(server):
+    view = TelemetryView(server, window_s=10.0, plot_hz=25.0, plot_refresh_hz=20.0,
+                         prefix="/t7")
+    sent = []
+    for k in range(30):  # 30 pushes within a few ms
+        view.push([frame(k * 0.04)])
+        sent.append(view.plots[0].data[0][-1])
+    assert view.renders == 30 and "t 1.16 s" in view.readout.content
+    assert len(set(sent)) == 1  # one plot refresh: the first
+    view.refresh()
+    x, _ = series(view, "Gains", "G bicep")
+    assert len(x) == 31  # the pad point and all 30 kept points
+    view.remove()
+
+
 def test_a_flood_of_frames_costs_little(server):
     """A producer publishing as fast as it can: the reader's batch holds thousands of frames
     per read; all but one per plot period are skipped after one lookup."""
@@ -87,9 +102,10 @@ def test_a_flood_of_frames_costs_little(server):
 
 
 def test_time_going_back_starts_the_plots_afresh(server):
-    view = TelemetryView(server, window_s=10.0, prefix="/t3")
+    view = TelemetryView(server, window_s=10.0, plot_hz=25.0, prefix="/t3")
     view.push([frame(100 + i * 0.04) for i in range(100)])
     view.push([frame(i * 0.04) for i in range(10)])
+    view.refresh()  # the plots' next refresh is not due yet (at most 20 a second)
     x, gain = series(view, "Gains", "G bicep")
     assert x[0] == pytest.approx(-10.0) and np.isnan(gain[0])  # the window, padded
     assert len(x) == 11 and x[1] == pytest.approx(-0.36)  # the 10 new points only
