@@ -1,8 +1,10 @@
 """Regenerate the dashboard screenshots in docs/img/ from a real browser session.
 
 Starts exotune (API + dashboard) on a throw-away database seeded like the browser tests, logs
-in with headless Debian Chromium and saves one picture per main view. Run it with the venv's
-Python after scripts/ci_chromium.sh: ``.venv/bin/python scripts/dashboard_screenshots.py``.
+in with headless Debian Chromium and saves one picture per main view, then starts a simulated
+session from the Session tab and saves the live view (arm, plots, E-STOP) and the inference
+trace once the tuner has worked for a while. Run it with the venv's Python after
+scripts/ci_chromium.sh: ``.venv/bin/python scripts/dashboard_screenshots.py``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ sys.path.insert(0, str(ROOT / "tests" / "ui"))
 import uikit  # noqa: E402  (the test helpers: server in a thread, seeded world, Chromium)
 
 OUT = ROOT / "docs" / "img"
+#: How long the simulated session runs before its pictures: a few repetitions of the task,
+#: so the plots hold a full window and the gains have been tuned.
+SESSION_S = 22
 
 
 def main() -> int:
@@ -43,6 +48,24 @@ def main() -> int:
             page.wait_for_timeout(1200)  # plots and the scene settle
             page.screenshot(path=str(OUT / name))
             print(OUT / name)
+        page.get_by_role("tab", name="Session", exact=True).click()
+        page.get_by_role("button", name="Start session").click()
+        page.get_by_role("button", name="E-STOP").wait_for()
+        page.wait_for_timeout(SESSION_S * 1000)
+        page.screenshot(path=str(OUT / "dashboard_session.png"))
+        print(OUT / "dashboard_session.png")
+        page.get_by_role("tab", name="Inference").click()
+        page.wait_for_timeout(1500)
+        page.screenshot(path=str(OUT / "dashboard_trace.png"))
+        print(OUT / "dashboard_trace.png")
+        page.get_by_role("tab", name="Signals").click()
+        page.get_by_role("button", name="E-STOP").click()
+        page.get_by_text("STANDBY — E-STOP", exact=False).first.wait_for()
+        page.wait_for_timeout(1200)
+        page.screenshot(path=str(OUT / "dashboard_estop.png"))
+        print(OUT / "dashboard_estop.png")
+        page.get_by_role("button", name="Stop session").click()
+        page.get_by_text("No session runs for").wait_for()
         browser.close()
     return 0
 
