@@ -1,0 +1,376 @@
+"""Dashboard benchmark: a 1 kHz simulated session and 5 headless Chromium browsers on the
+dashboard of a real `exotune serve` on 127.0.0.1, for a fixed time; then the same with an
+unthrottled producer flooding the session's telemetry hub inside the server.
+
+The server runs in its own process, as `exotune serve` builds it (API, dashboard, the
+session manager), with one addition for the benchmark: a thread that writes each tab's
+redraw count to a file and, while a flag file exists, publishes copies of the session's
+newest frame into its hub as fast as Python can. Per browser the benchmark counts what
+reaches the page (an init script wraps the Worker that reads viser's websocket): viser's
+messages, websocket batches and telemetry updates (each redraw carries one readout text),
+and how many of those the page drew (the readout's text changing in the DOM, seen by a
+MutationObserver). The device loop's late chunks come from the session's timing (REST).
+Bounded: every phase runs --seconds.
+
+    .venv/bin/python bench/bench_dashboard.py [--browsers 5] [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+CHROMIUM = "/usr/bin/chromium"
+# The flags tests/ui/uikit.py uses: headless, no sandbox (root in CI), nothing fetched.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--no-first-run", "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"]
+ADMIN = "bench-admin@exotune.local"
+PASSWORD = "bench-password-0123456789"
+API = "/api/v1"
+#: Counts viser's messages as its websocket worker hands them to the page (viser 1.1.1 reads
+#: the websocket in a Web Worker and posts each received batch to the main thread).
+COUNT_WS = """(() => {
+  const Native = window.Worker;
+  window.__exo = {batches: 0, messages: 0, received: 0, updates: 0};
+  // A markdown element's text travels as its "_markdown" property.
+  const isReadout = (m) => m.type === 'GuiUpdateMessage' && m.updates &&
+      typeof m.updates._markdown === 'string' && m.updates._markdown.includes(' · elbow ');
+  class Counted extends Native {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener('message', (e) => {
+        if (e.data && e.data.type === 'message_batch') {
+          window.__exo.batches += 1;
+          window.__exo.messages += e.data.messages.length;
+          window.__exo.received += e.data.messages.filter(isReadout).length;
+        }
+      });
+    }
+  }
+  window.Worker = Counted;
+})();"""
+#: The patient picker's dropdown (the row of the label "Patient").
+PICKER = ("xpath=.//label[normalize-space(.)='Patient']"
+          "/ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+#: The tab shows the session's readout (polled on a timer: the page is busy drawing).
+READOUT_SHOWN = ("() => [...document.querySelectorAll('p')]"
+                 ".some(p => p.textContent.includes(' · elbow '))")
+#: Counts changes of the live readout's text (one per redraw that reached the DOM).
+COUNT_UPDATES = """() => {
+  let el = null, last = null;
+  const find = () => [...document.querySelectorAll('p')]
+      .find(p => p.textContent.includes(' · elbow '));
+  new MutationObserver(() => {
+    if (!el || !el.isConnected) el = find();
+    if (!el) return;
+    const text = el.textContent;
+    if (text !== last) { last = text; window.__exo.updates += 1; }
+  }).observe(document.body, {subtree: true, childList: true, characterData: true});
+}"""
+
+
+# --- the server process ------------------------------------------------------------------------
+
+
+def serve(stats_path: Path, flood_flag: Path, deflate: bool) -> int:
+    """`exotune serve` with the dashboard, plus the benchmark's stats and flood thread;
+    ``deflate=False`` serves websockets without permessage-deflate (an experiment: uvicorn
+    compresses every proxied frame by default)."""
+    from server import commands
+    from server.cli import build_parser
+
+    if not deflate:
+        import uvicorn
+
+        run = uvicorn.run
+        uvicorn.run = lambda *a, **k: run(*a, **{**k, "ws_per_message_deflate": False})
+
+    def extend(app: Any, settings: Any) -> None:
+        from clinic_ui import mount
+
+        dashboard = mount(app, settings)
+        threading.Thread(target=_bench_hook, args=(app, dashboard, stats_path, flood_flag),
+                         daemon=True, name="bench-hook").start()
+
+    args = build_parser().parse_args(["serve", "--host", "127.0.0.1"])
+    args.extend_app = extend
+    return commands.cmd_serve(args)
+
+
+def _bench_hook(app: Any, dashboard: Any, stats_path: Path, flood_flag: Path) -> None:
+    from clinic_ui.views.session import SessionView
+
+    published = 0
+    while True:
+        views = [v for w in dashboard.workspaces() for v in w.views
+                 if isinstance(v, SessionView)]
+        stats = {"renders": [v.telemetry.renders for v in views],
+                 "lost": sum(v._attached.sub.lost for v in views if v._attached),
+                 "published": published, "cpu_s": sum(os.times()[:2])}
+        tmp = stats_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(stats))
+        tmp.replace(stats_path)
+        lives = app.state.session_manager.all()
+        if flood_flag.exists() and lives:
+            # As fast as Python can for 0.2 s: copies of the newest frame (same time, so
+            # the plots stay truthful), thousands per reader's read.
+            hub = lives[0].hub
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                latest = hub.latest()
+                frame = dict(latest.frame) if latest is not None else {"t": 0.0}
+                for _ in range(200):
+                    hub.publish(frame)
+                published += 200
+        else:
+            time.sleep(0.2)
+
+
+# --- the benchmark -----------------------------------------------------------------------------
+
+
+def _niced_chromium(where: Path, nice: int) -> str:
+    """Chromium, or a wrapper starting it at lower priority: in a clinic the browsers run on
+    other computers, here they share the server's cores (each drawing WebGL in software)."""
+    if nice <= 0:
+        return CHROMIUM
+    wrapper = where / "chromium-niced"
+    wrapper.write_text(f'#!/bin/sh\nexec nice -n {nice} {CHROMIUM} "$@"\n')
+    wrapper.chmod(0o755)
+    return str(wrapper)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_server(tmp: Path, port: int, deflate: bool) -> subprocess.Popen[bytes]:
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("EXOTUNE_")},
+           "EXOTUNE_DATA_DIR": str(tmp / "data"), "EXOTUNE_ADMIN_EMAIL": ADMIN,
+           "EXOTUNE_ADMIN_PASSWORD": PASSWORD, "EXOTUNE_PORT": str(port)}
+    log = open(tmp / "server.log", "wb")  # noqa: SIM115 - lives with the process
+    proc = subprocess.Popen([sys.executable, __file__, "--serve", str(tmp),
+                             "deflate" if deflate else "plain"], env=env,
+                            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise SystemExit((tmp / "server.log").read_text())
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("the server did not start within 120 s")
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Bench:
+    def __init__(self, tmp: Path, port: int, proc: subprocess.Popen[bytes]) -> None:
+        self.tmp, self.proc = tmp, proc
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60,
+                                 trust_env=False)
+        token = self.http.post(f"{API}/auth/login", data={
+            "username": ADMIN, "password": PASSWORD}).json()["access_token"]
+        self.http.headers["Authorization"] = f"Bearer {token}"
+        self.session_id: int | None = None
+
+    def timing(self) -> dict[str, Any]:
+        return self.http.get(f"{API}/sessions/{self.session_id}").json()["live"]["timing"]
+
+    def stats(self) -> dict[str, Any]:
+        return json.loads((self.tmp / "stats.json").read_text())
+
+    def measure(self, pages: list[Any], seconds: float) -> dict[str, Any]:
+        def pagestats() -> list[dict[str, float]]:
+            return [p.evaluate("() => ({...window.__exo})") for p in pages]
+
+        b0, s0, t0 = pagestats(), self.stats(), self.timing()
+        c0, w0 = _cpu_s(self.proc.pid), time.monotonic()
+        time.sleep(seconds)  # Playwright stays idle: the browsers and the server do the work
+        elapsed = time.monotonic() - w0
+        b1, s1, t1, c1 = pagestats(), self.stats(), self.timing(), _cpu_s(self.proc.pid)
+
+        def rate(key: str) -> list[float]:
+            return [round((b[key] - a[key]) / elapsed, 1) for a, b in zip(b0, b1, strict=True)]
+
+        r0 = s0["renders"] + [0] * (len(s1["renders"]) - len(s0["renders"]))
+        chunks, late = t1["chunks"] - t0["chunks"], t1["late"] - t0["late"]
+        return {"seconds": round(elapsed, 2), "received_per_s": rate("received"),
+                "updates_per_s": rate("updates"), "messages_per_s": rate("messages"),
+                "batches_per_s": rate("batches"),
+                "server_redraws_per_s": [round((b - a) / elapsed, 1)
+                                         for a, b in zip(r0, s1["renders"], strict=True)],
+                "frames_skipped_by_readers": s1["lost"] - s0["lost"],
+                "published_per_s": round((s1["published"] - s0["published"]) / elapsed),
+                "chunks": chunks, "late": late, "late_pct": 100.0 * late / max(1, chunks),
+                "max_late_ms_so_far": t1["max_late_ms"], "realtime": t1["realtime"],
+                "server_cpu_pct_of_one_core": round(100.0 * (c1 - c0) / elapsed, 1),
+                "load_average": round(os.getloadavg()[0], 1)}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory() as tmp_name, sync_playwright() as p:
+        tmp, port = Path(tmp_name), _free_port()
+        proc = _start_server(tmp, port, not args.no_deflate)
+        browsers: list[Any] = []
+        try:
+            bench = Bench(tmp, port, proc)
+            patient = bench.http.get(f"{API}/patients").json()[0]
+            r = bench.http.post(f"{API}/sessions", json={
+                "patient_id": patient["id"], "tuner": True, "device": {
+                    "kind": "sim", "task": "vertical", "scenario": "normal",
+                    "virtual_patient_seed": 1}})
+            r.raise_for_status()
+            bench.session_id = r.json()["id"]
+            time.sleep(2.0)  # the loop settles after its start
+            # The device loop with no browser, for comparison: this machine's own lateness.
+            baseline = bench.measure([], args.seconds)
+            chromium = _niced_chromium(tmp, args.browser_nice)
+            pages = []
+            for i in range(args.browsers):
+                browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+                browsers.append(browser)
+                page = browser.new_page(viewport={"width": args.width, "height": args.height})
+                page.set_default_timeout(120_000)
+                page.add_init_script(COUNT_WS)
+                try:
+                    page.goto(f"http://127.0.0.1:{port}/login")
+                    page.fill("#email", ADMIN)
+                    page.fill("#password", PASSWORD)
+                    page.click("button[type=submit]")
+                    page.get_by_text("exotune ·").wait_for()
+                    # The demo patient is the only one: pick it in the patient picker.
+                    page.locator(PICKER).last.locator("input").first.click(force=True)
+                    page.get_by_role("option", name=patient["code"], exact=True).click(
+                        force=True)
+                    page.wait_for_function(READOUT_SHOWN, polling=250, timeout=120_000)
+                except Exception:
+                    print(f"browser {i + 1} did not get its dashboard; it shows:\n"
+                          + page.inner_text("body")[:600], file=sys.stderr)
+                    raise
+                page.evaluate(COUNT_UPDATES)
+                pages.append(page)
+            time.sleep(3.0)  # every tab attached and drawing
+            steady = bench.measure(pages, args.seconds)
+            (tmp / "flood").touch()
+            time.sleep(0.5)
+            flooded = bench.measure(pages, args.seconds)
+            (tmp / "flood").unlink()
+            bench.http.post(f"{API}/sessions/{bench.session_id}/stop")
+        finally:
+            for browser in browsers:
+                browser.close()
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    return {"browsers": args.browsers, "viewport": f"{args.width}x{args.height}",
+            "browser_nice": args.browser_nice, "websocket_deflate": not args.no_deflate,
+            "baseline": baseline, "steady": steady, "flood": flooded}
+
+
+def _range(values: list[float]) -> str:
+    return f"{min(values):.1f}-{max(values):.1f}" if values else "-"
+
+
+def report(res: dict[str, Any]) -> str:
+    ok = lambda c: "met" if c else "NOT MET"  # noqa: E731
+    lines = [f"# bench_dashboard {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, "
+             f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
+             f"1 simulated session at 1 kHz; {res['browsers']} headless Chromium browsers "
+             f"({res['viewport']}, nice {res['browser_nice']}) on the same machine; "
+             f"websocket permessage-deflate {'on' if res['websocket_deflate'] else 'off'}; "
+             f"{res['steady']['seconds']:g} s per phase; load average (1 min) at the end of "
+             f"each phase: {res['baseline']['load_average']} / {res['steady']['load_average']}"
+             f" / {res['flood']['load_average']}\n",
+             "| phase | measurement | value (per browser: min-max) | target |",
+             "|---|---|---|---|"]
+    b = res["baseline"]
+    lines += [f"| no browser | device-loop chunks later than 5 ms | {b['late']} of "
+              f"{b['chunks']} ({b['late_pct']:.3f} %) | (this machine) |",
+              f"| no browser | server process CPU | {b['server_cpu_pct_of_one_core']:.0f} % "
+              "of one core | |"]
+    for name, r in (("5 browsers", res["steady"]), ("+ flood", res["flood"])):
+        lines += [
+            f"| {name} | telemetry updates received per s | {_range(r['received_per_s'])} | "
+            f">= 25: {ok(bool(r['received_per_s']) and min(r['received_per_s']) >= 25)} |",
+            f"| {name} | of them drawn in the page per s | {_range(r['updates_per_s'])} | |",
+            f"| {name} | viser messages / websocket batches per s | "
+            f"{_range(r['messages_per_s'])} / {_range(r['batches_per_s'])} | |",
+            f"| {name} | server redraws per tab per s | {_range(r['server_redraws_per_s'])}"
+            " | <= 30 (throttled) |",
+            f"| {name} | device-loop chunks later than 5 ms | {r['late']} of {r['chunks']} "
+            f"({r['late_pct']:.3f} %) | < 0.1 %: {ok(r['late_pct'] < 0.1)} |",
+            f"| {name} | server process CPU | {r['server_cpu_pct_of_one_core']:.0f} % of one "
+            "core | |"]
+    f = res["flood"]
+    lines.append(f"| + flood | frames the flood published per s | {f['published_per_s']:,} "
+                 f"(the tabs' readers skipped {f['frames_skipped_by_readers']:,}) | |")
+    lines.append(f"\nworst device-loop lateness since the session started: "
+                 f"{f['max_late_ms_so_far']:.1f} ms; the loop ran under SCHED_RR: "
+                 f"{f['realtime']}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    if len(sys.argv) == 4 and sys.argv[1] == "--serve":
+        sys.path.insert(0, str(ROOT))
+        where = Path(sys.argv[2])
+        return serve(where / "stats.json", where / "flood", sys.argv[3] == "deflate")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--browsers", type=int, default=5)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=800)
+    ap.add_argument("--browser-nice", type=int, default=19,
+                    help="run the browsers at this niceness (0: as the server)")
+    ap.add_argument("--no-deflate", action="store_true",
+                    help="serve websockets without permessage-deflate (uvicorn's default "
+                         "is on)")
+    args = ap.parse_args()
+    if not (1 <= args.browsers <= 10 and 2 <= args.seconds <= 300):
+        raise SystemExit("--browsers 1..10, --seconds 2..300")
+    if not os.access(CHROMIUM, os.X_OK):
+        raise SystemExit(f"no Chromium at {CHROMIUM} (scripts/ci_chromium.sh installs it)")
+    res = run(args)
+    text = report(res)
+    print(text + "\n\n" + json.dumps(res))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / f"dashboard-{datetime.now(UTC):%Y%m%dT%H%M}.md"
+    out.write_text(text + "\n\n```json\n" + json.dumps(res, indent=1) + "\n```\n")
+    print(f"\nwritten to {out.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
