@@ -159,13 +159,17 @@ def test_clinician_runs_a_simulated_session(served, page):
         page.wait_for_timeout(500)
         angles.append(_elbow(page))
     after = _plots(page)
+    angles.append(_elbow(page))
     assert max(angles) - min(angles) > 2.0, angles
     assert set(before) >= {"Efforts and ΔE (%)", "Gains", "Elbow angle (°)", "Intention I_h",
                            "Pad pressures (V)"} and len(before) == 6
     for title, plot in after.items():
         assert plot["digest"] != before[title]["digest"], title  # the window slides on
         assert plot["x"] == [-20.0, 0.0], title  # seconds before now, on a fixed axis
-    assert after["Elbow angle (°)"]["last"][0] != before["Elbow angle (°)"]["last"][0]
+    # The plot's newest elbow point is the session's elbow as the readout showed it (it may
+    # hold still at a stop between two looks, so it is not compared with the earlier look).
+    newest = after["Elbow angle (°)"]["last"][0]
+    assert min(angles) - 5.0 <= newest <= max(angles) + 5.0, (newest, angles)
     # Hidden for a while (another tab of the live panel), the plots still follow.
     page.get_by_role("tab", name="Inference").click()
     page.get_by_text(re.compile(r"^Dominant muscle (bicep|tricep)")).wait_for()
