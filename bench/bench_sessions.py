@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import platform
 import socket
@@ -22,6 +23,7 @@ import tempfile
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -127,7 +129,10 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
             except subprocess.TimeoutExpired:
                 proc.kill()
     chunks = sum(after[s]["chunks"] - before[s]["chunks"] for s in ids)
-    late = sum(after[s]["late"] - before[s]["late"] for s in ids)
+    # a chunk more than RESYNC_S late restarts the schedule and is counted apart; it is late
+    resyncs = sum(after[s]["resyncs"] - before[s]["resyncs"] for s in ids)
+    late = sum(after[s]["late"] - before[s]["late"] for s in ids) + resyncs
+    window = window_lateness(ids, before, after)
     rec = [(after[s]["recording_cpu_s"] - before[s]["recording_cpu_s"]) / elapsed * 100
            for s in ids]
     loop = [(after[s]["loop_busy_s"] - before[s]["loop_busy_s"]) / elapsed * 100 for s in ids]
@@ -135,8 +140,9 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     return {
         "sessions": args.sessions, "subscribers": args.subscribers, "rate_hz": args.rate,
         "seconds": round(elapsed, 1), "chunks": chunks, "late_chunks": late,
-        "late_share_pct": 100 * late / max(1, chunks),
-        "max_late_ms": max(after[s]["max_late_ms"] for s in ids),
+        "resyncs": resyncs, "late_share_pct": 100 * late / max(1, chunks),
+        **window,
+        "max_late_ms_since_start": max(after[s]["max_late_ms"] for s in ids),
         "frames_per_subscriber_per_s": float(np.mean(counts)) / elapsed,
         "latency_ms": {q: float(np.percentile(lat, q)) for q in (50, 95, 99)},
         "latency_max_ms": float(lat.max()),
@@ -145,6 +151,44 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         "loop_busy_pct_of_core_per_session": float(np.mean(loop)),
         "server_cpu_pct_of_one_core": 100 * cpu / elapsed,
     }
+
+
+def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
+                    after: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """The worst lateness within the measured window, and whether the loops were late
+    together (a stall of the whole process) or each on its own.
+
+    ``max_late_ms`` counts from the session's start (its start-up included), so the worst
+    comes from the late chunks each session lists with their time (``recent_late``) that
+    are newer than its first snapshot, and, when none is, from the lateness histogram."""
+    edges = after[ids[0]]["lateness_edges_ms"]
+    hist = [sum(after[s]["lateness_hist"][i] - before[s]["lateness_hist"][i] for s in ids)
+            for i in range(len(edges) + 1)]
+    events: list[tuple[float, float, int]] = []
+    complete = True
+    for s in ids:
+        seen = max((m for m, _ in before[s]["recent_late"]), default=-math.inf)
+        mine = [(m, ms, s) for m, ms in after[s]["recent_late"] if m > seen]
+        complete &= len(mine) >= (after[s]["late"] + after[s]["resyncs"]
+                                  - before[s]["late"] - before[s]["resyncs"])
+        events += mine
+    events.sort()
+    if events:
+        worst: float = max(ms for _, ms, _ in events)
+    else:  # nothing over 5 ms: the upper edge of the highest bucket that has chunks
+        top = max((i for i, n in enumerate(hist) if n), default=0)
+        worst = edges[min(top, len(edges) - 1)]
+    # One episode: late chunks whose stalls (start = chunk start - lateness) overlap.
+    episodes: list[tuple[float, set[int]]] = []
+    for m, ms, s in events:
+        if episodes and m - ms / 1e3 <= episodes[-1][0] + 0.002:
+            episodes[-1] = (max(episodes[-1][0], m), episodes[-1][1] | {s})
+        else:
+            episodes.append((m, {s}))
+    together = sum(1 for _, ss in episodes if len(ss) == len(ids))
+    return {"max_late_ms": worst, "max_late_exact": bool(events) and complete,
+            "lateness_hist": dict(zip([*map(str, edges), "inf"], hist, strict=True)),
+            "late_episodes": len(episodes), "late_episodes_all_sessions": together}
 
 
 def main() -> None:
@@ -157,7 +201,9 @@ def main() -> None:
     if not (1 <= args.sessions <= 64 and 0 <= args.subscribers <= 200
             and 1 <= args.seconds <= 600):
         raise SystemExit("--sessions 1..64, --subscribers 0..200, --seconds 1..600")
+    load0 = os.getloadavg()[0]
     res = asyncio.run(run(args))
+    res["load_before"], res["load_after"] = load0, os.getloadavg()[0]
     lat = res["latency_ms"]
     rec = res["recording_cpu_pct_of_core_per_session"]
     print(f"# bench_sessions {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, "
@@ -167,9 +213,13 @@ def main() -> None:
     print("| measurement | value | target |")
     print("|---|---|---|")
     ok = lambda c: "met" if c else "NOT MET"  # noqa: E731
+    worst = (f"worst {res['max_late_ms']:.1f} ms" if res["max_late_exact"] else
+             f"worst >= {res['max_late_ms']:.1f} ms" if res["late_chunks"] else
+             f"worst <= {res['max_late_ms']:g} ms")
     print(f"| device-loop chunks later than 5 ms | {res['late_chunks']} of {res['chunks']} "
-          f"({res['late_share_pct']:.3f} %), worst {res['max_late_ms']:.1f} ms | < 0.1 %: "
-          f"{ok(res['late_share_pct'] < 0.1)} |")
+          f"({res['late_share_pct']:.3f} %), {worst}; {res['late_episodes']} episodes, "
+          f"{res['late_episodes_all_sessions']} with all {res['sessions']} loops late | "
+          f"< 0.1 %: {ok(res['late_share_pct'] < 0.1)} |")
     print(f"| telemetry latency device -> WebSocket client | p50 {lat[50]:.1f} ms, p95 "
           f"{lat[95]:.1f} ms, p99 {lat[99]:.1f} ms | p95 <= 20 ms: {ok(lat[95] <= 20)} |")
     print(f"| frames per subscriber per second | {res['frames_per_subscriber_per_s']:.1f} | "
@@ -179,6 +229,8 @@ def main() -> None:
     print(f"| device loop busy per session | {res['loop_busy_pct_of_core_per_session']:.2f} % "
           f"of one core (wall time working) | |")
     print(f"| server process CPU | {res['server_cpu_pct_of_one_core']:.0f} % of one core | |")
+    print(f"| load average (1 min) before / after | {res['load_before']:.2f} / "
+          f"{res['load_after']:.2f} | |")
     print("\n" + json.dumps(res))
 
 

@@ -32,6 +32,7 @@ from server.profiles.models import ProfileVersion
 from server.recordings.writer import RecordingWriter
 from server.sessions.fanout import TelemetryHub
 from server.sessions.models import FINAL_STATUSES, LIVE_STATUSES, DeviceSession
+from server.sessions.priority import SHARED_PRIORITY, SharedLockPriority
 from server.sessions.runtime import LiveSession, SessionError
 from server.sessions.schemas import LslDeviceIn, SessionStart, SimDeviceIn
 from server.sessions.watchdog import WatchdogLimits
@@ -74,6 +75,11 @@ class SessionManager:
         # busy thread keeps it up to 5 ms, the whole lateness budget of a chunk.
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # The threads the loops wait for when they need the interpreter lock run above
+        # other processes while sessions do (see server.sessions.priority); that needs the
+        # loops themselves a step higher.
+        self.shared_priority = SharedLockPriority(
+            SHARED_PRIORITY if rt_priority > SHARED_PRIORITY else 0)
         self._db = sessions
         self.device_factory = device_factory
         self.watchdog = watchdog
@@ -113,6 +119,13 @@ class SessionManager:
         for live in self.all():
             self._persist_end(live.id, live)
         self._persist.submit(lambda: None).result(timeout)
+
+    def settle(self, timeout: float = 10.0) -> bool:
+        """Wait until what the live sessions recorded so far (rows and events) and every
+        status change queued before this call are in the database; True if all are."""
+        ok = all(live.recorder.flush(timeout) for live in self.all())
+        self._persist.submit(lambda: None).result(timeout)
+        return ok
 
     # --- queries -----------------------------------------------------------------------------
 
@@ -196,8 +209,10 @@ class SessionManager:
         # young collection first (milliseconds), so recent cyclic garbage is not frozen.
         gc.collect(1)
         gc.freeze()
+        self.shared_priority.exclude(live.thread)
         with self._lock:
             self._live[session_row.id] = live
+        self.shared_priority.hold()  # released when _persist_end forgets the session
         live.recorder.event("start", 0.0, {"profile_version": version,
                                            "device": req.device.model_dump(mode="json"),
                                            "tuner": req.tuner, "settings":
@@ -290,7 +305,9 @@ class SessionManager:
                 .values(status=final, ended_at=utcnow(), end_reason=live.end_reason))
             db.commit()
         with self._lock:
-            self._live.pop(session_id, None)
+            ended = self._live.pop(session_id, None)
+        if ended is not None:
+            self.shared_priority.release()
 
 
 def _patient_for_body(db: Session, user: User, patient_id: int) -> Patient:

@@ -9,6 +9,7 @@ their own threads, the hub never blocks."""
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import math
@@ -16,6 +17,7 @@ import os
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -37,6 +39,11 @@ LATE_S = 0.005
 #: Behind by more than this (a stalled process, a calibration), the loop starts afresh from
 #: now instead of bursting to catch up.
 RESYNC_S = 0.200
+#: Late chunks remembered with their time, so a benchmark can ask which fell in its window
+#: and whether the sessions were late together (a process-wide stall) or each on its own.
+LATE_EVENTS = 256
+#: Upper edges (ms) of the lateness histogram of every chunk; the last bucket is above 200.
+LATENESS_EDGES_MS = (1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0)
 
 
 def _realtime(priority: int) -> bool:
@@ -55,6 +62,7 @@ def _realtime(priority: int) -> bool:
 
 class Recorder(Protocol):
     def append(self, rows: np.ndarray) -> None: ...
+    def flush(self, timeout: float | None = 30.0) -> bool: ...
     def event(self, kind: str, t: float, data: dict[str, Any],
               user_id: int | None = None) -> None: ...
     def close(self) -> object: ...
@@ -75,6 +83,21 @@ class Timing:
     resyncs: int = 0
     max_late_ms: float = 0.0
     busy_s: float = 0.0  # time spent working (not sleeping) on the loop
+    #: (time.monotonic() at the chunk's start, lateness in ms) of recent late chunks and
+    #: resyncs; CLOCK_MONOTONIC is the machine's, so other processes can place them in time
+    recent_late: deque[tuple[float, float]] = field(
+        default_factory=lambda: deque(maxlen=LATE_EVENTS))
+    #: chunks per lateness bucket (LATENESS_EDGES_MS): differenced, a window's distribution
+    histogram: list[int] = field(default_factory=lambda: [0] * (len(LATENESS_EDGES_MS) + 1))
+
+    def record(self, began: float, late_s: float) -> None:
+        """Count one chunk that started ``late_s`` after its deadline."""
+        late_ms = late_s * 1e3
+        self.chunks += 1
+        self.max_late_ms = max(self.max_late_ms, late_ms)
+        self.histogram[bisect.bisect_left(LATENESS_EDGES_MS, late_ms)] += 1
+        if late_s > LATE_S:
+            self.recent_late.append((began, late_ms))
 
 
 @dataclass
@@ -94,7 +117,7 @@ class Snapshot:
     faults: list[str]
     calibration: dict[str, Any] | None
     t: float
-    timing: dict[str, bool | int | float]
+    timing: dict[str, Any]
     recording_error: str | None
 
 
@@ -145,6 +168,8 @@ class LiveSession:
         self._last_row: np.ndarray | None = None
         self._t = 0.0
         self.timing = Timing()
+        self._late_seen = (0, 0)
+        self._late_list: list[list[float]] = []
         self.rt_priority = rt_priority
         self.realtime = False
         #: set when the recording lost data or cannot be written (the session runs on)
@@ -172,6 +197,11 @@ class LiveSession:
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
+
+    @property
+    def thread(self) -> threading.Thread:
+        """The device loop's thread (it sets its own priority: see ``rt_priority``)."""
+        return self._thread
 
     def snapshot(self) -> Snapshot:
         return self._snapshot
@@ -316,8 +346,7 @@ class LiveSession:
                     deadline = began
                 elif late > LATE_S:
                     self.timing.late += 1
-                self.timing.max_late_ms = max(self.timing.max_late_ms, late * 1e3)
-                self.timing.chunks += 1
+                self.timing.record(began, late)
                 self._chunk(n)
                 if self._calibration is not None and self._calibration.get("running"):
                     self._run_calibration()
@@ -492,12 +521,17 @@ class LiveSession:
             t=self._t,
             timing=self._timing(), recording_error=self.recording_error)
 
-    def _timing(self) -> dict[str, bool | int | float]:
+    def _timing(self) -> dict[str, Any]:
         t = self.timing
-        out: dict[str, bool | int | float] = {
+        # Rebuilt every chunk, so the late list is copied only when it has grown.
+        if self._late_seen != (t.late, t.resyncs):
+            self._late_seen = (t.late, t.resyncs)
+            self._late_list = [[round(m, 6), round(ms, 3)] for m, ms in t.recent_late]
+        out: dict[str, Any] = {
             "realtime": self.realtime, "chunks": t.chunks, "late": t.late,
             "resyncs": t.resyncs, "max_late_ms": round(t.max_late_ms, 3),
-            "loop_busy_s": round(t.busy_s, 6)}
+            "loop_busy_s": round(t.busy_s, 6), "recent_late": self._late_list,
+            "lateness_edges_ms": list(LATENESS_EDGES_MS), "lateness_hist": list(t.histogram)}
         stats = getattr(self.recorder, "stats", None)
         if stats is not None and not callable(stats):
             out["recording_cpu_s"] = round(stats.writer_cpu_s, 6)

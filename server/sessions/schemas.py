@@ -108,9 +108,12 @@ class LiveOut(Out):
     faults: list[str]
     calibration: dict[str, Any] | None
     t: float = Field(description="device time of the latest sample, s")
-    timing: dict[str, bool | int | float] = Field(
+    timing: dict[str, Any] = Field(
         description="realtime (the loop runs under SCHED_RR), chunks, late (> 5 ms after "
-                    "their deadline), resyncs, max_late_ms, loop_busy_s, recording_cpu_s")
+                    "their deadline), resyncs, max_late_ms (since the start), loop_busy_s, "
+                    "recording_cpu_s, recent_late ([monotonic s, ms] of the last 256 late "
+                    "chunks), lateness_hist (chunks per lateness bucket, upper edges in "
+                    "lateness_edges_ms)")
     recording_error: str | None = Field(description="set when the recording lost data or "
                                                     "cannot be written; the session runs on")
     frame: dict[str, Any] | None = Field(description="the latest telemetry frame")

@@ -222,6 +222,9 @@ def _sessions(request: pytest.FixtureRequest) -> Any:
             time.sleep(1.2)
             for pid in (world.patient_a, world.patient_b):
                 mgr.stop(db, db.get(DeviceSession, LIVE[pid]), admin, "")
+    # The recorders write their start / e-stop events from threads of their own: all of it
+    # must be in before the test's snapshot, or the snapshot changes under the test.
+    assert mgr.settle()
     yield
     LIVE.clear()
 
