@@ -28,6 +28,8 @@ DEFAULT_EPSILON = 0.05
 #: Budget of grid points for the completeness search (before refinement): uniform samples
 #: plus every term's breakpoints and the midpoints between them (where gaps open).
 GRID_BUDGET = 1_500
+#: Rounds of the local search around the weakest grid point (the step shrinks 4x a round).
+REFINE_ROUNDS = 6
 
 
 def check(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
@@ -36,6 +38,15 @@ def check(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Fin
     if not 0.0 < epsilon < 1.0:
         raise ValueError(f"epsilon must lie in (0, 1), got {epsilon}")
     return list(_check_cached(spec.model_dump_json(), epsilon))
+
+
+def check_json(spec_json: str, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
+    """``check`` of the spec written as ``spec_json`` (``ControllerSpec.model_dump_json``),
+    validated once: a process that receives specs as JSON (the server's checks child) would
+    otherwise validate, dump and validate again (~0.1 ms). Raises as validating it would."""
+    if not 0.0 < epsilon < 1.0:
+        raise ValueError(f"epsilon must lie in (0, 1), got {epsilon}")
+    return list(_check_cached(spec_json, epsilon))
 
 
 @functools.lru_cache(maxsize=512)
@@ -82,8 +93,9 @@ def consistency(spec: ControllerSpec) -> list[Finding]:
     """Rules with the same IF part must conclude the same thing; flag overlaps too."""
     out: list[Finding] = []
     seen: dict[object, int] = {}
+    keys = [rule.antecedent_key() for rule in spec.rules]  # the pairs below need each n times
     for r, rule in enumerate(spec.rules):
-        key = rule.antecedent_key()
+        key = keys[r]
         if key in seen:
             first = seen[key]
             other = spec.rules[first]
@@ -105,7 +117,7 @@ def consistency(spec: ControllerSpec) -> list[Finding]:
     for (a, ra), (b, rb) in itertools.permutations(enumerate(spec.rules), 2):
         if ra.connective != "and" or rb.connective != "and" or ra.then == rb.then:
             continue
-        ka, kb = ra.antecedent_key()[1], rb.antecedent_key()[1]
+        ka, kb = keys[a][1], keys[b][1]
         if ka < kb:
             names = ", ".join(sorted({c[0] for c in kb - ka}))
             out.append(Finding(
@@ -266,10 +278,16 @@ def reachability(spec: ControllerSpec) -> list[Finding]:
     """Terms that are (almost) zero everywhere inside their input's range."""
     out: list[Finding] = []
     for var in spec.inputs:
-        xs = np.unique(np.concatenate([
-            _axis_samples(var.range, 2001),
-            np.clip([t.mf.location for t in var.terms], *var.range)]))
-        for t in var.terms:
+        locations = np.clip([t.mf.location for t in var.terms], *var.range)
+        xs = None
+        for t, at in zip(var.terms, locations, strict=True):
+            # Its location (clipped) is one of the samples, so a term plainly true there
+            # peaks above the level over all of them: the common case, answered without
+            # evaluating the 2,001 samples (the margin of 2 covers any last-bit rounding).
+            if float(t.mf(at)) >= 2.0 * NO_FIRE_LEVEL:
+                continue
+            if xs is None:
+                xs = np.unique(np.concatenate([_axis_samples(var.range, 2001), locations]))
             peak = float(np.max(t.mf(xs)))
             if peak < NO_FIRE_LEVEL:
                 out.append(Finding(
@@ -284,28 +302,101 @@ def reachability(spec: ControllerSpec) -> list[Finding]:
 # --- completeness --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True, nogil=True)
-def _best_activation(I: np.ndarray, F: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """The largest rule activation at each point (column) of X, via the traced kernel."""
-    nin = X.shape[0]
-    n_terms = I[K.H_NTERM]
-    n_rules = I[K.H_NRULE]
-    best = np.empty(X.shape[1])
-    x = np.empty(nin)
-    xc = np.empty(nin)
-    mu = np.empty(n_terms)
-    act = np.empty(n_rules)
-    z = np.empty(n_rules)
-    for p in range(X.shape[1]):
-        for i in range(nin):
-            x[i] = X[i, p]
-        K.trace_point(I, F, x, xc, mu, act, z)
-        best[p] = act.max()
+# The kernels' own compile options (FMA contraction, numpy's division semantics): the inlined
+# membership equations must round exactly as they do in the inference kernel.
+@K._jit(nogil=True)
+def _best_activation(I: np.ndarray, F: np.ndarray, values: np.ndarray,
+                     starts: np.ndarray) -> np.ndarray:
+    """The largest rule activation at each point of the grid spanned by the axes
+    ``values[starts[i]:starts[i + 1]]``, in the order of ``np.meshgrid(*axes,
+    indexing="ij")`` flattened (the last axis fastest).
+
+    The same arithmetic as the inference kernel (``K.infer``) point by point -- clipped
+    inputs, ``K.mf_value``, the rule's join in clause order, times the weight, the maximum
+    as ``np.max`` takes it (NaN wins) -- but a grid is separable: each term's membership
+    depends on one axis, so it is computed once per axis value instead of once per point
+    (the points are all the products of the axes). That was ~90 % of the check's time."""
+    u = np.uint64  # unsigned indices, as in the kernels: no negative-index wraparound
+    nin = u(I[K.H_NIN])
+    nterm = u(I[K.H_NTERM])
+    nrule = u(I[K.H_NRULE])
+    lo = u(I[K.H_F_LO])
+    hi = u(I[K.H_F_HI])
+    tin = u(I[K.H_T_INPUT])
+    tkind = u(I[K.H_T_KIND])
+    tpoff = u(I[K.H_T_POFF])
+    size = np.empty(nin, dtype=np.uint64)
+    longest = u(0)
+    n = u(1)
+    for i in range(nin):
+        size[i] = u(starts[i + 1] - starts[i])
+        longest = max(longest, size[i])
+        n *= size[i]
+    mu = np.empty((nterm, longest))
+    for t in range(nterm):
+        i = u(I[tin + t])
+        kind = I[tkind + t]
+        off = u(I[tpoff + t])
+        for j in range(size[i]):
+            x = K.clip(values[u(starts[i]) + j], F[lo + i], F[hi + i])
+            mu[t, j] = K.mf_value(kind, F, off, x)
+    conn = u(I[K.H_R_CONN])
+    ncl = u(I[K.H_R_NCL])
+    cl0 = u(I[K.H_R_CL0])
+    cterm = u(I[K.H_C_TERM])
+    cneg = u(I[K.H_C_NEG])
+    wts = u(I[K.H_F_WEIGHT])
+    and_m = I[K.H_AND]
+    or_m = I[K.H_OR]
+    at = np.zeros(nin, dtype=np.uint64)  # the point's index on each axis
+    cur = np.empty(nterm)  # each term's membership at the current point
+    for t in range(nterm):
+        cur[t] = mu[t, 0]
+    best = np.empty(n)
+    for p in range(n):
+        top = 0.0
+        for r in range(nrule):
+            op = K.rule_op(I[conn + r], and_m, or_m)
+            c0 = u(I[cl0 + r])
+            m = cur[u(I[cterm + c0])]
+            acc = 1.0 - m if I[cneg + c0] != 0 else m
+            for c in range(c0 + u(1), c0 + u(I[ncl + r])):
+                m = cur[u(I[cterm + c])]
+                acc = K.join(acc, 1.0 - m if I[cneg + c] != 0 else m, op)
+            w = F[wts + r] * acc
+            if r == 0 or (top == top and (w > top or w != w)):  # once NaN, NaN
+                top = w
+        best[p] = top
+        # The next point: an odometer over the axes, the last one fastest; only the terms of
+        # the axes that moved change.
+        i = nin
+        while i > 0:
+            i -= u(1)
+            at[i] += u(1)
+            if at[i] < size[i]:
+                break
+            at[i] = u(0)
+        for t in range(nterm):
+            k = u(I[tin + t])
+            if k >= i:
+                cur[t] = mu[t, at[k]]
     return best
 
 
-def _axis_candidates(spec: ControllerSpec, n: int) -> list[np.ndarray]:
-    axes = []
+def _grid_best(ints: np.ndarray, floats: np.ndarray,
+               axes: list[np.ndarray]) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``_best_activation`` over the grid of ``axes``, and the grid's shape."""
+    sizes = tuple(len(a) for a in axes)
+    starts = np.array([0, *itertools.accumulate(sizes)], dtype=np.int64)
+    values = np.concatenate(axes, dtype=np.float64)
+    return _best_activation(ints, floats, values, starts), sizes
+
+
+def _axis_marks(spec: ControllerSpec) -> list[np.ndarray]:
+    """Each input's range ends, its terms' locations and breakpoints (clipped into the
+    range) and the midpoints between them: the candidates that do not depend on the number
+    of uniform samples."""
+    out = []
     for var in spec.inputs:
         lo, hi = var.range
         marks = [lo, hi]
@@ -313,40 +404,119 @@ def _axis_candidates(spec: ControllerSpec, n: int) -> list[np.ndarray]:
             marks += [t.mf.location, *t.mf.breakpoints()]
         marks = sorted({min(max(x, lo), hi) for x in marks})
         mids = [0.5 * (a + b) for a, b in itertools.pairwise(marks)]
-        axes.append(np.unique(np.concatenate([_axis_samples(var.range, n), marks, mids])))
-    return axes
+        out.append(np.array(marks + mids, dtype=np.float64))
+    return out
+
+
+def _axis_candidates(spec: ControllerSpec, n: int,
+                     marks: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    """Per input: ``n`` uniform samples and the ``_axis_marks``, sorted, without repeats."""
+    if marks is None:
+        marks = _axis_marks(spec)
+    lo = np.array([v.range[0] for v in spec.inputs], dtype=np.float64)
+    hi = np.array([v.range[1] for v in spec.inputs], dtype=np.float64)
+    return [np.unique(np.concatenate([samples, m]))
+            for samples, m in zip(_linspaces(lo, hi, n), marks, strict=True)]
+
+
+@nb.njit(cache=True, nogil=True)
+def _linspace_clipped(start: float, stop: float, n: int, lo: float, hi: float,
+                      out: np.ndarray) -> None:
+    """``out[:] = np.clip(np.linspace(start, stop, n), lo, hi)`` (n >= 2), rounded as numpy
+    rounds it: ``k * step`` and ``+ start`` separately (compiled without FMA contraction),
+    ``(k / div) * delta`` when the step is zero, the last value ``stop`` exactly, and the
+    clip's maximum then minimum, NaN kept."""
+    div = n - 1
+    delta = stop - start
+    step = delta / div
+    for k in range(n):
+        y = (k / div) * delta if step == 0.0 else k * step
+        out[k] = y + start
+    out[n - 1] = stop
+    for k in range(n):
+        x = out[k]
+        x = x if (x != x or x > lo) else lo
+        out[k] = x if (x != x or x < hi) else hi
+
+
+@nb.njit(cache=True, nogil=True)
+def _refine(I: np.ndarray, F: np.ndarray, point: np.ndarray, step: np.ndarray, n: int,
+            lo: np.ndarray, hi: np.ndarray, worst: float, rounds: int) -> float:
+    """The local search of ``completeness``, compiled: each round, the grid of ``n`` values
+    per input over ``point +- step`` (clipped into the range); its weakest point, if weaker
+    than ``worst``, becomes ``point`` (updated in place); the step shrinks 4x. Returns the
+    weakest best activation found. The same values as the NumPy loop it replaces (argmin's
+    first-minimum-or-first-NaN included), without its ~25 us of calls per round."""
+    nin = point.size
+    values = np.empty(nin * n)
+    starts = np.arange(0, (nin + 1) * n, n)
+    for _ in range(rounds):
+        for i in range(nin):
+            _linspace_clipped(point[i] - step[i], point[i] + step[i], n, lo[i], hi[i],
+                              values[i * n:(i + 1) * n])
+        b = _best_activation(I, F, values, starts)
+        j = 0
+        m = b[0]
+        if m == m:
+            for p in range(1, b.size):
+                v = b[p]
+                if v != v:
+                    j = p
+                    break
+                if v < m:
+                    m = v
+                    j = p
+        if b[j] < worst:
+            worst = b[j]
+            rest = j
+            for i in range(nin - 1, -1, -1):  # unravel: the last axis varies fastest
+                point[i] = values[i * n + rest % n]
+                rest //= n
+        for i in range(nin):
+            step[i] = step[i] / 4.0
+    return worst
+
+
+def _linspaces(start: np.ndarray, stop: np.ndarray, n: int) -> list[np.ndarray]:
+    """``np.linspace(start[i], stop[i], n)`` for each i, in one call: linspace's arithmetic
+    is elementwise, so on arrays it gives every column as the scalar call would -- unless
+    some step is zero, where it switches all columns to another formula (for subnormal
+    steps), so then each is done alone."""
+    if np.any(stop == start):
+        return [np.linspace(a, b, n) for a, b in zip(start, stop, strict=True)]
+    return list(np.linspace(start, stop, n).T)
+
+
+def _weakest(spec: ControllerSpec) -> tuple[float, np.ndarray]:
+    """The weakest best rule activation found over the input domain, and where."""
+    ints, floats = pack(spec)
+    n_in = len(spec.inputs)
+    per_axis = max(3, int(GRID_BUDGET ** (1.0 / n_in)))
+    marks = _axis_marks(spec)
+    axes = _axis_candidates(spec, per_axis, marks)
+    while math.prod(len(a) for a in axes) > 2 * GRID_BUDGET and per_axis > 3:
+        per_axis = max(3, per_axis // 2)
+        axes = _axis_candidates(spec, per_axis, marks)
+    while math.prod(len(a) for a in axes) > 8 * GRID_BUDGET:
+        # Many terms on many inputs: thin the candidate lists evenly.
+        axes = [a[::2] if len(a) > 3 else a for a in axes]
+    best, shape = _grid_best(ints, floats, axes)
+    k = int(np.argmin(best))
+    point = np.array([a[i] for a, i in zip(axes, np.unravel_index(k, shape), strict=True)],
+                     dtype=np.float64)
+    worst = float(best[k])
+    # Refine around the worst grid point: shrinking local grids, a few rounds.
+    step = np.array([(v.range[1] - v.range[0]) / max(per_axis - 1, 1) for v in spec.inputs])
+    lo = np.array([v.range[0] for v in spec.inputs], dtype=np.float64)
+    hi = np.array([v.range[1] for v in spec.inputs], dtype=np.float64)
+    worst = float(_refine(ints, floats, point, step, 9 if n_in <= 3 else 5, lo, hi, worst,
+                          REFINE_ROUNDS))
+    return worst, point
 
 
 def completeness(spec: ControllerSpec, *, epsilon: float = DEFAULT_EPSILON) -> list[Finding]:
     """Search the input domain for the point where the best rule fires least."""
-    ints, floats = pack(spec)
-    n_in = len(spec.inputs)
-    per_axis = max(3, int(GRID_BUDGET ** (1.0 / n_in)))
-    axes = _axis_candidates(spec, per_axis)
-    while math.prod(len(a) for a in axes) > 2 * GRID_BUDGET and per_axis > 3:
-        per_axis = max(3, per_axis // 2)
-        axes = _axis_candidates(spec, per_axis)
-    while math.prod(len(a) for a in axes) > 8 * GRID_BUDGET:
-        # Many terms on many inputs: thin the candidate lists evenly.
-        axes = [a[::2] if len(a) > 3 else a for a in axes]
-    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(n_in, -1)
-    best = _best_activation(ints, floats, np.ascontiguousarray(grid))
-    k = int(np.argmin(best))
-    point = grid[:, k].copy()
-    worst = float(best[k])
-    # Refine around the worst grid point: shrinking local grids, a few rounds.
-    step = np.array([(v.range[1] - v.range[0]) / max(per_axis - 1, 1) for v in spec.inputs])
-    local_n = 9 if n_in <= 3 else 5
-    for _ in range(6):
-        local = [np.clip(np.linspace(point[i] - step[i], point[i] + step[i], local_n),
-                         *spec.inputs[i].range) for i in range(n_in)]
-        g = np.array(np.meshgrid(*local, indexing="ij")).reshape(n_in, -1)
-        b = _best_activation(ints, floats, np.ascontiguousarray(g))
-        j = int(np.argmin(b))
-        if b[j] < worst:
-            worst = float(b[j])
-            point = g[:, j].copy()
-        step = step / 4.0
+    worst, point = _weakest(spec)
     where = ", ".join(f"{v.name}={_fmt(x)}" for v, x in zip(spec.inputs, point, strict=True))
     if worst < NO_FIRE_LEVEL:
         return [Finding(

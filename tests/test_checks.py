@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pydantic
 import pytest
 from conftest import gauss_input, levels_output, rule, triangle_spec
+from hypothesis import HealthCheck, given, settings
+from strategies import controller_specs
 
 import core_fuzzy as cf
-from core_fuzzy.checks import NO_FIRE_LEVEL, check, completeness, has_errors
+from core_fuzzy import checks
+from core_fuzzy import kernels as K
+from core_fuzzy.checks import NO_FIRE_LEVEL, check, check_json, completeness, has_errors
+from core_fuzzy.engine import pack
 from core_fuzzy.membership import Gaussian, Triangular
 from core_fuzzy.spec import ControllerSpec
 from core_fuzzy.variables import InputVariable, Term
@@ -205,3 +212,50 @@ def test_bad_epsilon_rejected() -> None:
 
 def test_no_fire_level_is_below_any_gaussian_coverage() -> None:
     assert NO_FIRE_LEVEL < 1e-6
+
+
+# --- the compiled completeness search computes what the point-by-point one did -------------
+
+
+def _as_bits(values: object) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).view(np.int64)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(controller_specs(max_inputs=4, max_rules=16))
+def test_the_grid_kernel_is_the_traced_inference_point_by_point(spec: ControllerSpec) -> None:
+    """The grid kernel computes each membership once per axis value; the activations are
+    bit for bit the inference kernel's at every point of the grid (as ``act.max()``)."""
+    ints, floats = pack(spec)
+    axes = checks._axis_candidates(spec, 5)
+    best, shape = checks._grid_best(ints, floats, axes)
+    grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(axes), -1)
+    xc, mu = np.empty(len(axes)), np.empty(int(ints[K.H_NTERM]))
+    act, z = np.empty(int(ints[K.H_NRULE])), np.empty(int(ints[K.H_NRULE]))
+    expected = np.empty(grid.shape[1])
+    for p in range(grid.shape[1]):
+        K.trace_point(ints, floats, np.ascontiguousarray(grid[:, p]), xc, mu, act, z)
+        expected[p] = act.max()
+    assert shape == tuple(len(a) for a in axes)
+    assert np.array_equal(_as_bits(best), _as_bits(expected))
+
+
+@pytest.mark.parametrize(("start", "stop", "lo", "hi"), [
+    (0.2, 0.4, 0.0, 1.0), (-0.1, 0.1, 0.0, 1.0), (0.9, 1.1, 0.0, 1.0), (3.0, 3.0, 1.0, 20.0),
+    (1.0, 1.0 + 5e-324, 0.0, 2.0), (-1e-310, 1e-310, -1.0, 1.0), (7.1, 7.3, 7.2, 7.25),
+    (-100.0, -100.0 + 1e-13, -100.0, 100.0), (0.1, 0.7, 0.3, 0.3)])
+@pytest.mark.parametrize("n", [2, 5, 9])
+def test_the_compiled_linspace_rounds_as_numpy(start: float, stop: float, lo: float,
+                                                hi: float, n: int) -> None:
+    out = np.empty(n)
+    checks._linspace_clipped(start, stop, n, lo, hi, out)
+    assert np.array_equal(_as_bits(out), _as_bits(np.clip(np.linspace(start, stop, n), lo, hi)))
+
+
+def test_check_json_is_check_of_the_spec() -> None:
+    for spec in (cf.presets.f_Ed(), cf.presets.f_Eo(), triangle_spec(gap=True)):
+        assert check_json(spec.model_dump_json()) == check(spec)
+    with pytest.raises(pydantic.ValidationError):
+        check_json('{"name": "x"}')
+    with pytest.raises(ValueError, match="epsilon"):
+        check_json(cf.presets.f_Ed().model_dump_json(), epsilon=0.0)
