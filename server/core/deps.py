@@ -127,7 +127,12 @@ class TokenFirstRoute(APIRoute):
 CurrentUser = Annotated[User, Depends(get_current_user)]
 
 
-def _require_role(role: str, roles: tuple[str, ...]) -> None:
+#: Who may change a patient's clinical parameters.
+EDITOR_ROLES = ("admin", "clinician")
+
+
+def require_role(role: str, roles: tuple[str, ...]) -> None:
+    """403 unless ``role`` is one of ``roles``."""
     if role not in roles:
         raise HTTPException(status.HTTP_403_FORBIDDEN,
                             f"this needs the role {' or '.join(roles)}; you are {role}")
@@ -137,14 +142,14 @@ def require_roles(*roles: str) -> Callable[[User], Coroutine[Any, Any, User]]:
     """A dependency that admits only users with one of ``roles`` (403 otherwise)."""
 
     async def check(user: CurrentUser) -> User:
-        _require_role(user.role, roles)
+        require_role(user.role, roles)
         return user
 
     return check
 
 
 AdminUser = Annotated[User, Depends(require_roles("admin"))]
-EditorUser = Annotated[User, Depends(require_roles("admin", "clinician"))]
+EditorUser = Annotated[User, Depends(require_roles(*EDITOR_ROLES))]
 
 
 def client_address(request: Request) -> str:
@@ -267,11 +272,11 @@ def require_actor(*roles: str) -> Callable[[Request, str | None], Coroutine[Any,
         user_id = user_id_for(request.app.state.settings, token)
         engine = request.app.state.engine
         found = await in_thread("read", lambda: actor_by_id(engine, user_id))
-        _require_role(found.role, roles)
+        require_role(found.role, roles)
         return found
 
     return actor
 
 
 #: The logged-in admin or clinician (401, then 403), as an Actor.
-EditorActor = Annotated[Actor, Depends(require_actor("admin", "clinician"))]
+EditorActor = Annotated[Actor, Depends(require_actor(*EDITOR_ROLES))]

@@ -28,9 +28,10 @@ import subprocess
 import sys
 import threading
 from collections import OrderedDict
-from typing import Any
 
-from core_fuzzy.checks import check
+from pydantic import TypeAdapter
+
+from core_fuzzy.checks import check, check_json
 from core_fuzzy.findings import Finding
 from core_fuzzy.spec import ControllerSpec
 
@@ -68,10 +69,15 @@ def _write_frame(fd: int, data: bytes) -> None:
         view = view[os.write(fd, view):]
 
 
+#: Findings as the child sends them: a JSON list, written and read by pydantic's own (Rust)
+#: serialiser, ~4x quicker than building dicts for ``json`` and models from them.
+_FINDINGS = TypeAdapter(list[Finding])
+
+
 def serve(fd_in: int, fd_out: int) -> None:
-    """The child: a spec's JSON in, its findings' fields (or the error's name) out, until
-    the parent closes the pipe."""
-    check(ControllerSpec.model_validate_json(_demo_spec()))  # load numba's kernels first
+    """The child: a spec's JSON in, its findings as a JSON list (or the error's name as a
+    JSON string) out, until the parent closes the pipe."""
+    check_json(_demo_spec())  # load numba's kernels first
     _write_frame(fd_out, b'"ready"')
     while True:
         try:
@@ -79,11 +85,11 @@ def serve(fd_in: int, fd_out: int) -> None:
         except (EOFError, OSError):
             return
         try:
-            found = check(ControllerSpec.model_validate_json(spec_json))
-            answer: Any = [f.model_dump() for f in found]
+            # The parent sends model_dump_json text: validated once, as check's cache would.
+            answer = _FINDINGS.dump_json(check_json(spec_json.decode()))
         except Exception as exc:  # the parent checks again in-process, and raises there
-            answer = exc.__class__.__name__
-        _write_frame(fd_out, json.dumps(answer).encode())
+            answer = json.dumps(exc.__class__.__name__).encode()
+        _write_frame(fd_out, answer)
 
 
 def _demo_spec() -> str:
@@ -138,14 +144,14 @@ class Checker:
             return None
         try:
             _write_frame(self._to_child, spec_json.encode())
-            answer = json.loads(_read_frame(self._from_child, ANSWER_TIMEOUT_S))
+            answer = _read_frame(self._from_child, ANSWER_TIMEOUT_S)
+            if not answer.startswith(b"["):  # it raised: let the in-process check raise it
+                return None
+            return _FINDINGS.validate_json(answer)
         except (EOFError, OSError, ValueError):  # TimeoutError is an OSError
             log.warning("the checks' child process is gone or hung; checking in-process")
             self._stop()
             return None
-        if not isinstance(answer, list):  # it raised: let the in-process check raise it here
-            return None
-        return [Finding(**fields) for fields in answer]
 
     def _start(self) -> None:
         """Start the child in a background thread (call with the lock held)."""

@@ -13,9 +13,10 @@ from core_fuzzy import formats
 from core_fuzzy.errors import FormatError
 from server.core.db import read_connection
 from server.core.deps import (
+    EDITOR_ROLES,
     UNAUTHORIZED,
+    Actor,
     CurrentUser,
-    EditorActor,
     EditorUser,
     SessionDep,
     TokenFirstRoute,
@@ -23,6 +24,7 @@ from server.core.deps import (
     client_address,
     in_thread,
     oauth2,
+    require_role,
     user_id_for,
 )
 from server.core.schemas import (
@@ -83,23 +85,6 @@ def list_versions(patient_id: IdPath, user: CurrentUser, db: SessionDep) -> list
 # body (422), and the database work comes after both. ``response_model`` still documents them.
 
 
-@router.post("", response_model=ProfileOut, status_code=201, responses=SAVE_ERRORS)
-async def create_version(patient_id: IdPath, data: ProfileCreate, actor: EditorActor,
-                         request: Request) -> Response:
-    """Save a new version. Checks run first; warnings come back with the saved version."""
-    engine, address = request.app.state.engine, client_address(request)
-
-    def save() -> bytes:
-        with engine.connect() as conn:
-            saved = service.save_version(conn, actor, actor.role, patient_id,
-                                         data.base_version, data.reason, data.spec, address)
-            conn.commit()
-        return saved.response_json()
-
-    return Response(await in_thread("write", save), status_code=201,
-                    media_type="application/json")
-
-
 def _path_id(value: object) -> int | None:
     """A raw path parameter as the id FastAPI will validate it to, when it plainly is one."""
     if isinstance(value, int):
@@ -144,6 +129,52 @@ async def read_version(
         engine, user_id = request.app.state.engine, found.user_id
         found = await in_thread("read", lambda: _read(engine, user_id, patient_id, version))
     return Response(found.response_json(), media_type="application/json")
+
+
+def _read_save(engine: Engine, user_id: int, patient_id: int) -> service.SaveRead:
+    with read_connection(engine) as conn:
+        return service.read_for_save(conn, user_id, patient_id)
+
+
+@authenticates
+async def _read_for_save(
+        request: Request,
+        token: Annotated[str | None, Depends(oauth2)]) -> service.SaveRead:
+    """The user (401 if the token names no active user, 403 if they may not edit) and, in
+    the same query, what the save needs of the patient in the path (``_read_for_request``
+    for saves): the save itself is then its inserts alone."""
+    user_id = user_id_for(request.app.state.settings, token)
+    checker.warm()
+    engine = request.app.state.engine
+    patient_id = _path_id(request.path_params.get("patient_id")) or 0
+    found = await in_thread("read", lambda: _read_save(engine, user_id, patient_id))
+    if not found.user_active:
+        raise UNAUTHORIZED
+    assert found.row is not None
+    require_role(found.row.role, EDITOR_ROLES)
+    return found
+
+
+@router.post("", response_model=ProfileOut, status_code=201, responses=SAVE_ERRORS)
+async def create_version(
+        patient_id: IdPath, data: ProfileCreate,
+        found: Annotated[service.SaveRead, Depends(_read_for_save)],
+        request: Request) -> Response:
+    """Save a new version. Checks run first; warnings come back with the saved version."""
+    engine, address = request.app.state.engine, client_address(request)
+    if found.patient_id != patient_id:  # the dependency could not read the path: read again
+        user_id = found.user_id
+        found = await in_thread("read", lambda: _read_save(engine, user_id, patient_id))
+    row = found.row
+    assert row is not None
+    actor = Actor(found.user_id, row.email, row.role)
+
+    def save() -> bytes:
+        return service.save_read(engine, found, actor, data.base_version, data.reason,
+                                 data.spec, address).response_json()
+
+    return Response(await in_thread("write", save), status_code=201,
+                    media_type="application/json")
 
 
 @router.get("/{version:int}/diff/{other}", response_model=DiffOut, responses=READ_ERRORS)

@@ -11,14 +11,15 @@ from typing import Any, Protocol
 from fastapi import HTTPException, status
 from fastapi.responses import JSONResponse
 from pydantic import TypeAdapter
-from sqlalchemy import Integer, and_, bindparam, func, insert, select
-from sqlalchemy.engine import Connection, Row
+from sqlalchemy import Integer, Text, and_, bindparam, func, insert, select
+from sqlalchemy.engine import Connection, Engine, Row
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from core_fuzzy.findings import Finding
+from server.audit.models import AuditEntry
 from server.audit.service import record, record_now
-from server.core.db import utcnow
+from server.core.db import UTCDateTime, utcnow
 from server.core.schemas import unknown_reference
 from server.patients.models import Patient
 from server.profiles.checker import checker
@@ -257,6 +258,12 @@ def _dump(profile: TuningProfile) -> Any:
 # --- saving --------------------------------------------------------------------------------
 
 
+def _lost_race(base_version: int | None) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT,
+                         f"another version based on {base_version} was saved first; "
+                         "reload and apply your change again")
+
+
 def _stale(patient_id: int, base_version: int | None, latest: int | None) -> HTTPException:
     return HTTPException(
         status.HTTP_409_CONFLICT,
@@ -300,16 +307,43 @@ class Saved:
 
 _INSERT_VERSION = insert(ProfileVersion)
 
+#: The version and its audit entry in one statement (PostgreSQL: an INSERT in a WITH), which
+#: run in autocommit is also its own transaction: one round trip instead of four (BEGIN, two
+#: INSERTs, COMMIT), and each round trip costs ~0.1 ms of CPU on both sides. The entry is
+#: selected from the new version's row, so it exists exactly when the version does.
+_NEW_VERSION = insert(ProfileVersion).values(
+    patient_id=bindparam("patient_id", type_=Integer),
+    version=bindparam("version", type_=Integer),
+    base_version=bindparam("base_version", type_=Integer),
+    author_id=bindparam("author_id", type_=Integer),
+    reason=bindparam("reason", type_=Text), spec=bindparam("spec", type_=Text),
+    created_at=bindparam("created_at", type_=UTCDateTime),
+).returning(ProfileVersion.id).cte("new_version")
+_AUDIT_COLUMNS = ("at", "action", "actor_id", "actor_email", "patient_id", "target", "old",
+                  "new", "reason", "address")
+_AUDIT_TYPES = {"at": UTCDateTime(), "actor_id": Integer(), "patient_id": Integer()}
+_INSERT_VERSION_AND_AUDIT = insert(AuditEntry).from_select(
+    list(_AUDIT_COLUMNS),
+    select(*(bindparam(f"audit_{c}", type_=_AUDIT_TYPES.get(c, Text())) for c in _AUDIT_COLUMNS))
+    .select_from(_NEW_VERSION)).add_cte(_NEW_VERSION)
+
+
+def _audit_json(value: Any) -> str:
+    # How server.audit.service.record writes old and new, so both paths store the same text.
+    return json.dumps(value, sort_keys=True, default=str)
+
 
 def _insert(conn: Connection, db: Session | None, patient: Patient | int,
             active_version: int | None, latest: int | None, base_version: int | None,
             base_spec: str | None, reason: str, profile: TuningProfile, actor: Actor | None,
-            address: str, action: str) -> Saved:
+            address: str, action: str, one_statement: bool = False) -> Saved:
     """Check ``profile`` and add it as the version after ``latest`` (the caller has found
     ``base_version`` to be the latest), with its audit entry, on ``conn`` (``db``'s, when the
     caller has a Session); activate it if the patient has no active version. Everything is
     computed before the first write, so the write lock (SQLite) or the row locks (PostgreSQL)
-    are held only for the inserts and the commit."""
+    are held only for the inserts and the commit. ``one_statement``: ``conn`` is a PostgreSQL
+    connection in autocommit and the patient has an active version; both rows go in with one
+    statement, committed when this returns."""
     patient_id = patient if isinstance(patient, int) else patient.id
     found = findings(profile)
     errors = [f for f in found if f.severity == "error"]
@@ -325,6 +359,26 @@ def _insert(conn: Connection, db: Session | None, patient: Patient | int,
                      if base_spec is not None else [])
     audit_new = {"version": version, "changes": [
         {"path": p, "old": a, "new": b} for p, a, b in found_changes[:500]]}
+    actor_email = actor.email if actor else "system"
+    target = f"patient:{patient_id}/profile:{version}"
+    if one_statement:
+        assert active_version is not None
+        try:
+            conn.execute(_INSERT_VERSION_AND_AUDIT, {
+                "patient_id": patient_id, "version": version, "base_version": base_version,
+                "author_id": author_id, "reason": reason, "spec": spec_json,
+                "created_at": created_at, "audit_at": utcnow(), "audit_action": action,
+                "audit_actor_id": author_id, "audit_actor_email": actor_email,
+                "audit_patient_id": patient_id, "audit_target": target,
+                "audit_old": _audit_json({"version": base_version}),
+                "audit_new": _audit_json(audit_new), "audit_reason": reason,
+                "audit_address": address})
+        except IntegrityError:
+            raise _lost_race(base_version) from None
+        return Saved(version=version, base_version=base_version, author_id=author_id,
+                     reason=reason, created_at=created_at,
+                     active=active_version == version, spec_json=spec_json,
+                     warnings=[f for f in found if f.severity == "warning"])
     try:
         conn.execute(_INSERT_VERSION, {
             "patient_id": patient_id, "version": version, "base_version": base_version,
@@ -332,13 +386,10 @@ def _insert(conn: Connection, db: Session | None, patient: Patient | int,
             "created_at": created_at})
     except IntegrityError:
         (db or conn).rollback()
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"another version based on {base_version} was saved first; "
-                            "reload and apply your change again") from None
-    record_now(conn, action=action, actor_id=author_id,
-               actor_email=actor.email if actor else "system", patient_id=patient_id,
-               target=f"patient:{patient_id}/profile:{version}",
-               old={"version": base_version}, new=audit_new, reason=reason, address=address)
+        raise _lost_race(base_version) from None
+    record_now(conn, action=action, actor_id=author_id, actor_email=actor_email,
+               patient_id=patient_id, target=target, old={"version": base_version},
+               new=audit_new, reason=reason, address=address)
     if active_version is None:
         if db is not None and isinstance(patient, Patient):
             set_active(db, patient, version, "first version of the patient", actor, address)
@@ -368,37 +419,74 @@ def create_version(db: Session, patient: Patient, base_version: int | None, reas
     return saved.out(profile)
 
 
-#: What a save needs to know about the patient, in one query: whether the user may see it,
-#: its active and latest versions and the spec of the base version.
-_SAVE_CONTEXT = (
-    select(Patient.id, Patient.active_version,
-           select(CareTeamMember.user_id).where(
-               CareTeamMember.user_id == bindparam("user_id", type_=Integer),
-               CareTeamMember.team_id == Patient.team_id).exists().label("member"),
+# --- saving with the user and the patient read in one query, before the body ----------------
+
+#: What a save needs, read with the user (outer query) in the authenticating dependency:
+#: the user's role, whether they see the patient, its active and latest versions and the
+#: latest one's spec -- the base's, whenever the save is not stale (base = latest).
+_SAVE_READ = (
+    select(User.email, User.role, User.is_active, Patient.id.label("patient_id"),
+           Patient.active_version, _MEMBER.label("member"),
            select(func.max(ProfileVersion.version))
            .where(ProfileVersion.patient_id == Patient.id).scalar_subquery().label("latest"),
            select(ProfileVersion.spec)
-           .where(ProfileVersion.patient_id == Patient.id,
-                  ProfileVersion.version == bindparam("base_version", type_=Integer))
-           .scalar_subquery().label("base_spec"))
-    .where(Patient.id == bindparam("patient_id", type_=Integer)))
+           .where(ProfileVersion.patient_id == Patient.id)
+           .order_by(ProfileVersion.version.desc()).limit(1)
+           .scalar_subquery().label("latest_spec"))
+    .select_from(User)
+    .outerjoin(Patient, Patient.id == bindparam("patient_id", type_=Integer))
+    .where(User.id == bindparam("user_id", type_=Integer)))
 
 
-def save_version(conn: Connection, actor: Actor, role: str, patient_id: int,
-                 base_version: int | None, reason: str, profile: TuningProfile,
-                 address: str = "") -> Saved:
-    """``create_version`` on a Core connection (the caller commits), for a patient given by
-    id and an actor read without the ORM: the same checks in the same order (404 not
-    visible, 409 stale base, 422 check errors, 409 lost race), with one query before the
-    inserts."""
-    ctx = conn.execute(_SAVE_CONTEXT, {
-        "user_id": actor.id, "patient_id": patient_id, "base_version": base_version}).first()
-    if ctx is None or (role != "admin" and not ctx.member):
-        raise _no_patient(patient_id)
-    if base_version != ctx.latest:
-        raise _stale(patient_id, base_version, ctx.latest)
-    return _insert(conn, None, patient_id, ctx.active_version, ctx.latest, base_version,
-                   ctx.base_spec, reason, profile, actor, address, "profile.create")
+@dataclass(frozen=True, slots=True)
+class SaveRead:
+    """What ``POST .../profiles`` needs before its inserts, read in one query: the user
+    (``row`` None if there is no such user) and the patient the path names."""
+
+    user_id: int
+    patient_id: int
+    row: Row[Any] | None
+
+    @property
+    def user_active(self) -> bool:
+        return self.row is not None and bool(self.row.is_active)
+
+
+def read_for_save(conn: Connection, user_id: int, patient_id: int) -> SaveRead:
+    row = conn.execute(_SAVE_READ, {"user_id": user_id, "patient_id": patient_id}).first()
+    return SaveRead(user_id, patient_id, row)
+
+
+def save_read(engine: Engine, read: SaveRead, actor: Actor, base_version: int | None,
+              reason: str, profile: TuningProfile, address: str = "") -> Saved:
+    """``create_version`` without the ORM, for a user and patient read already
+    (``read_for_save``): the same checks in the same order (404 not visible, 409 stale base,
+    422 check errors, 409 lost race), and the inserts, committed.
+
+    On PostgreSQL a save of a patient who has a version is then one statement (both rows)
+    in autocommit, its own transaction: with the read, two round trips for the whole
+    request instead of six (a SELECT for the user, BEGIN, a SELECT, two INSERTs, COMMIT);
+    each costs ~0.1 ms of CPU in the server and in PostgreSQL. Reading before the checks
+    does not change what may happen: under READ COMMITTED the transaction's own SELECT did
+    not hold its snapshot for the INSERTs either. What keeps two saves of one base apart
+    is the unique (patient, version) pair: the second gets 409."""
+    row = read.row
+    assert row is not None and row.is_active  # an unknown or inactive user got 401 before
+    if row.patient_id is None or (row.role != "admin" and not row.member):
+        raise _no_patient(read.patient_id)
+    if base_version != row.latest:
+        raise _stale(read.patient_id, base_version, row.latest)
+    with engine.connect() as conn:
+        # A patient's first version also activates it, through the ORM: in a transaction.
+        one_statement = (conn.dialect.name == "postgresql"
+                         and row.active_version is not None)
+        if one_statement:
+            conn.execution_options(isolation_level="AUTOCOMMIT")
+        saved = _insert(conn, None, read.patient_id, row.active_version, row.latest,
+                        base_version, row.latest_spec, reason, profile, actor, address,
+                        "profile.create", one_statement=one_statement)
+        conn.commit()
+    return saved
 
 
 def set_active(db: Session, patient: Patient, version: int, reason: str, actor: Actor | None,

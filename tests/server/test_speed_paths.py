@@ -8,6 +8,7 @@ read when FastAPI reads the path differently."""
 from __future__ import annotations
 
 import copy
+import json
 import random
 import sqlite3
 import threading
@@ -21,6 +22,7 @@ from sqlalchemy.orm import Session
 from srvkit import API, add_user, audit_rows, default_spec
 
 from core_fuzzy.checks import check
+from server.audit.models import AuditEntry
 from server.core import security
 from server.core.db import _serialised_connection
 from server.patients.models import Patient
@@ -82,6 +84,32 @@ def test_a_save_is_audited_leaf_by_leaf(client, world, engine) -> None:
         "controllers.f_Ed.inputs[1].terms[1].mf.sigma", "device.gain_bicep"]
     assert (entry["old"], entry["reason"], entry["actor_id"]) == (
         {"version": 1}, "two changes", world.clin_a.id)
+    # Every column as server.audit.service.record writes it (PostgreSQL writes the entry in
+    # the version's own INSERT statement, SQLite with record_now).
+    assert (entry["actor_email"], entry["patient_id"], entry["target"], entry["address"]) == (
+        world.clin_a.email, pid, f"patient:{pid}/profile:2", "testclient")
+    with Session(engine) as db:
+        text = db.scalar(select(AuditEntry.new).where(AuditEntry.id == entry["id"]))
+        created = db.scalar(select(ProfileVersion.created_at).where(
+            ProfileVersion.patient_id == pid, ProfileVersion.version == 2))
+    assert text == json.dumps(entry["new"], sort_keys=True, default=str)
+    assert entry["at"].tzinfo is not None and abs(entry["at"] - created).total_seconds() < 5
+
+
+def test_a_save_of_a_first_version_activates_it_in_the_same_transaction(client, world,
+                                                                        engine) -> None:
+    r = client.post(f"{API}/patients", headers=world.admin.headers,
+                    json={"code": "FIRST-1", "team_id": world.team_a})
+    assert r.status_code == 201, r.text
+    pid = r.json()["id"]
+    r = client.post(f"{P}/{pid}/profiles", headers=world.clin_a.headers,
+                    json={"base_version": None, "reason": "first", "spec": default_spec()})
+    assert r.status_code == 201 and r.json()["active"] is True, r.text
+    with Session(engine) as db:
+        patient = db.get(Patient, pid)
+        assert patient is not None and patient.active_version == 1
+    assert [e["target"] for e in audit_rows(engine) if e["patient_id"] == pid][-2:] == [
+        f"patient:{pid}/profile:1", f"patient:{pid}"]
 
 
 def _reference_diff(old: Any, new: Any) -> list[tuple[str, Any, Any]]:
@@ -258,6 +286,20 @@ def test_a_path_the_dependency_cannot_read_is_read_once_validated(client, world,
     assert r.content == _model_answer(engine, pid, 1)
     r = client.get(f"{P}/{written.format(world.patient_b)}/profiles/1",
                    headers=world.clin_a.headers)
+    assert r.status_code == 404
+
+
+@pytest.mark.parametrize("written", ["+{}", "0{}", "%20{}"])
+def test_a_save_whose_path_the_dependency_cannot_read_is_read_once_validated(
+        client, world, written) -> None:
+    body = {"base_version": 1, "reason": "odd path", "spec": default_spec()}
+    r = client.post(f"{P}/{written.format(world.patient_a)}/profiles",
+                    headers=world.clin_a.headers, json=body)
+    assert r.status_code == 201 and r.json()["version"] == 2, r.text
+    r = client.get(f"{P}/{world.patient_a}/profiles/2", headers=world.clin_a.headers)
+    assert r.status_code == 200 and r.json()["reason"] == "odd path"
+    r = client.post(f"{P}/{written.format(world.patient_b)}/profiles",
+                    headers=world.clin_a.headers, json=body)
     assert r.status_code == 404
 
 
