@@ -12,7 +12,9 @@ base_version is known only then), responses read by Content-Length. Python's htt
 requests/s took about half a core from the server.
 
 Besides latency, each row gives the server process's CPU time per request (user + system,
-from /proc): unlike latency it is meaningful on a busy machine.
+from /proc, its checks child included): unlike latency it is meaningful on a busy machine;
+and on PostgreSQL, that of the database backends serving it (found by their application
+name), when they run on this machine.
 
     .venv/bin/python bench/bench_server.py [--postgres URL] [--rate 200] [--seconds 10]
         [--phases get,save,check,mixed] [--backends sqlite,postgresql] [--mixed-saves 0.1]
@@ -131,6 +133,59 @@ def cpu_seconds(pid: int) -> float:
     return total / CLK_TCK
 
 
+#: The application name the benchmarked server's PostgreSQL connections carry, so that their
+#: backend processes can be told from other clients'.
+PG_APPLICATION = "exotune-bench"
+
+
+class PgBackends:
+    """CPU time of the PostgreSQL backends serving the benchmarked server, from /proc (so
+    only for a server on this machine; None otherwise): the work each request makes
+    PostgreSQL do, which the server's own CPU does not include."""
+
+    def __init__(self, url: str) -> None:
+        from sqlalchemy import create_engine
+
+        # Our own connection has another application name, so it is not counted.
+        self.engine = create_engine(url, isolation_level="AUTOCOMMIT")
+
+    def _pids(self) -> list[int]:
+        from sqlalchemy import text
+
+        with self.engine.connect() as conn:
+            return list(conn.execute(text(
+                "SELECT pid FROM pg_stat_activity WHERE application_name = :name"),
+                {"name": PG_APPLICATION}).scalars())
+
+    def snapshot(self) -> dict[int, int] | None:
+        """Clock ticks of each backend now; None if they are not on this machine."""
+        out = {}
+        for pid in self._pids():
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                return None
+            out[pid] = int(fields[11]) + int(fields[12])
+        return out
+
+    @staticmethod
+    def seconds(before: dict[int, int] | None, after: dict[int, int] | None) -> float | None:
+        """CPU seconds between two snapshots (a backend started in between: all of its)."""
+        if before is None or after is None:
+            return None
+        return sum(t - before.get(pid, 0) for pid, t in after.items()) / CLK_TCK
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+
+def with_application_name(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).update_query_dict({"application_name": PG_APPLICATION}).render_as_string(
+        hide_password=False)
+
+
 # --- the load generator --------------------------------------------------------------------
 
 
@@ -232,6 +287,7 @@ class Phase:
     latencies_ms: list[float] = field(default_factory=list)
     codes: dict[int, int] = field(default_factory=dict)
     server_cpu_s: float = 0.0
+    postgres_cpu_s: float | None = None
     wall_s: float = 0.0
 
 
@@ -263,23 +319,27 @@ async def run_schedule(http: Http, rate: float, n: int, make: Make,
 
 
 async def run_phase(base: str, token: str, pid: int, rate: float, n: int, make: Make,
-                    label_of: Callable[[int], str] = lambda _k: "all") -> dict[str, Phase]:
+                    label_of: Callable[[int], str] = lambda _k: "all",
+                    postgres: PgBackends | None = None) -> dict[str, Phase]:
     host, port = base.removeprefix("http://").split(":")
     http = Http(host, int(port), token)
     await http.warm(32)
     warm: dict[str, Phase] = {label_of(k): Phase() for k in range(WARMUP)}
     await run_schedule(http, rate, WARMUP, make, warm, label_of)
     out = {label_of(k): Phase() for k in range(n)}
+    pg0 = postgres.snapshot() if postgres else None
     cpu0, t0 = cpu_seconds(pid), time.perf_counter()
     await run_schedule(http, rate, n, lambda k: make(WARMUP + k), out,
                        lambda k: label_of(WARMUP + k))
     cpu, wall = cpu_seconds(pid) - cpu0, time.perf_counter() - t0
+    pg = PgBackends.seconds(pg0, postgres.snapshot()) if postgres else None
     http.close()
     for phase in out.values():
         phase.wall_s = wall
         # The phase's CPU, shared by the requests in proportion to their count (a mixed
         # phase gets one figure per request overall).
         phase.server_cpu_s = cpu
+        phase.postgres_cpu_s = pg
     return out
 
 
@@ -295,8 +355,11 @@ def new_loop() -> asyncio.AbstractEventLoop:
 def bench_backend(name: str, url: str, rate: float, seconds: float, mixed_saves: float,
                   only: list[str]) -> list[list[str]]:
     with tempfile.TemporaryDirectory() as data_dir:
+        postgres = None
         if url.startswith("postgresql"):
             reset_postgres(url)
+            postgres = PgBackends(url)
+            url = with_application_name(url)
         proc, base = start_server(url, data_dir)
         try:
             token, ids, spec = seed(base, 400)
@@ -370,7 +433,7 @@ def bench_backend(name: str, url: str, rate: float, seconds: float, mixed_saves:
                 loop = new_loop()
                 try:
                     out = loop.run_until_complete(
-                        run_phase(base, token, proc.pid, rate, n, make, label_of))
+                        run_phase(base, token, proc.pid, rate, n, make, label_of, postgres))
                 finally:
                     loop.close()
                 total = sum(len(p.latencies_ms) for p in out.values())
@@ -384,6 +447,8 @@ def bench_backend(name: str, url: str, rate: float, seconds: float, mixed_saves:
                         name, prefix + label, f"{this_rate:.0f}", str(len(lat)), f"{p50:.1f}",
                         f"{p95:.1f}", f"{p99:.1f}", f"{lat.max():.1f}",
                         f"{1e3 * phase.server_cpu_s / total:.2f}",
+                        "" if phase.postgres_cpu_s is None
+                        else f"{1e3 * phase.postgres_cpu_s / total:.2f}",
                         " ".join(f"{k}:{v}" for k, v in sorted(phase.codes.items())),
                         f"<= {target:.0f} ms: {ok}"])
             return rows
@@ -396,6 +461,8 @@ def bench_backend(name: str, url: str, rate: float, seconds: float, mixed_saves:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 proc.kill()
+            if postgres is not None:
+                postgres.close()
 
 
 def main() -> None:
@@ -429,7 +496,7 @@ def main() -> None:
                 if line.startswith("model name")), "unknown")
     load = os.getloadavg()[0]
     head = ["backend", "request", "rate /s", "requests", "p50 ms", "p95 ms", "p99 ms",
-            "max ms", "server CPU ms/req", "status codes", "target"]
+            "max ms", "server CPU ms/req", "PostgreSQL CPU ms/req", "status codes", "target"]
     lines = [f"Server benchmark, {date.today().isoformat()}, {cpu}, {os.cpu_count()} cores, "
              f"Python {platform.python_version()}; one uvicorn process on 127.0.0.1, load "
              f"generator on the same machine; load average at the end {load:.2f}", "",
