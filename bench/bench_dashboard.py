@@ -1,18 +1,20 @@
 """Dashboard benchmark: a 1 kHz simulated session and 5 headless Chromium browsers on the
 dashboard of a real `exotune serve` on 127.0.0.1, for a fixed time; then the same with an
-unthrottled producer flooding the session's telemetry hub inside the server.
+unthrottled producer flooding the session's telemetry hub inside the server (by default
+10,000 frames a second, ten times a 1 kHz device publishing every sample; `--flood-hz 0`:
+as fast as Python can).
 
 The server runs in its own process, as `exotune serve` builds it (API, dashboard, the
 session manager), with one addition for the benchmark: a thread that writes each tab's
 redraw count to a file and, while a flag file exists, publishes copies of the session's
-newest frame into its hub as fast as Python can. Per browser the benchmark counts what
+newest frame into its hub at the flood's rate. Per browser the benchmark counts what
 reaches the page (an init script wraps the Worker that reads viser's websocket): viser's
 messages, websocket batches and telemetry updates (each redraw carries one readout text),
 and how many of those the page drew (the readout's text changing in the DOM, seen by a
 MutationObserver). The device loop's late chunks come from the session's timing (REST).
 Bounded: every phase runs --seconds.
 
-    .venv/bin/python bench/bench_dashboard.py [--browsers 5] [--seconds 20]
+    .venv/bin/python bench/bench_dashboard.py [--browsers 5] [--seconds 20] [--flood-hz N]
 """
 
 from __future__ import annotations
@@ -127,19 +129,36 @@ def _bench_hook(app: Any, dashboard: Any, stats_path: Path, flood_flag: Path) ->
         tmp.write_text(json.dumps(stats))
         tmp.replace(stats_path)
         lives = app.state.session_manager.all()
-        if flood_flag.exists() and lives:
-            # As fast as Python can for 0.2 s: copies of the newest frame (same time, so
-            # the plots stay truthful), thousands per reader's read.
+        rate = _flood_rate(flood_flag)
+        if rate is not None and lives:
+            # For 0.2 s: copies of the newest frame (same time, so the plots stay truthful)
+            # at ``rate`` frames a second in 1 ms bursts, or as fast as Python can (0).
             hub = lives[0].hub
-            end = time.monotonic() + 0.2
-            while time.monotonic() < end:
+            began = time.monotonic()
+            end = began + 0.2
+            sent = 0
+            while (now := time.monotonic()) < end:
+                due = 200 if rate == 0 else int((now - began) * rate) - sent
+                if due <= 0:
+                    time.sleep(0.001)
+                    continue
                 latest = hub.latest()
                 frame = dict(latest.frame) if latest is not None else {"t": 0.0}
-                for _ in range(200):
+                for _ in range(due):
                     hub.publish(frame)
-                published += 200
+                sent += due
+            published += sent
         else:
             time.sleep(0.2)
+
+
+def _flood_rate(flag: Path) -> int | None:
+    """The flood's frames per second while the flag file exists (0: as fast as Python can),
+    else None."""
+    try:
+        return int(flag.read_text() or "0")
+    except (FileNotFoundError, ValueError):
+        return None
 
 
 # --- the benchmark -----------------------------------------------------------------------------
@@ -281,7 +300,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 pages.append(page)
             time.sleep(3.0)  # every tab attached and drawing
             steady = bench.measure(pages, args.seconds)
-            (tmp / "flood").touch()
+            (tmp / "flood.tmp").write_text(str(args.flood_hz))
+            (tmp / "flood.tmp").replace(tmp / "flood")  # never read half-written
             time.sleep(0.5)
             flooded = bench.measure(pages, args.seconds)
             (tmp / "flood").unlink()
@@ -294,7 +314,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    return {"browsers": args.browsers, "viewport": f"{args.width}x{args.height}",
+    return {"browsers": args.browsers, "flood_hz": args.flood_hz,
+            "viewport": f"{args.width}x{args.height}",
             "browser_nice": args.browser_nice, "websocket_deflate": not args.no_deflate,
             "baseline": baseline, "steady": steady, "flood": flooded}
 
@@ -320,7 +341,9 @@ def report(res: dict[str, Any]) -> str:
               f"{b['chunks']} ({b['late_pct']:.3f} %) | (this machine) |",
               f"| no browser | server process CPU | {b['server_cpu_pct_of_one_core']:.0f} % "
               "of one core | |"]
-    for name, r in (("5 browsers", res["steady"]), ("+ flood", res["flood"])):
+    flood = (f"+ flood at {res['flood_hz']:,}/s" if res["flood_hz"] else
+             "+ flood, as fast as Python can")
+    for name, r in ((f"{res['browsers']} browsers", res["steady"]), (flood, res["flood"])):
         lines += [
             f"| {name} | telemetry updates received per s | {_range(r['received_per_s'])} | "
             f">= 25: {ok(bool(r['received_per_s']) and min(r['received_per_s']) >= 25)} |",
@@ -328,13 +351,13 @@ def report(res: dict[str, Any]) -> str:
             f"| {name} | viser messages / websocket batches per s | "
             f"{_range(r['messages_per_s'])} / {_range(r['batches_per_s'])} | |",
             f"| {name} | server redraws per tab per s | {_range(r['server_redraws_per_s'])}"
-            " | <= 30 (throttled) |",
+            " | the reader's 30 a second, whatever the producer |",
             f"| {name} | device-loop chunks later than 5 ms | {r['late']} of {r['chunks']} "
             f"({r['late_pct']:.3f} %) | < 0.1 %: {ok(r['late_pct'] < 0.1)} |",
             f"| {name} | server process CPU | {r['server_cpu_pct_of_one_core']:.0f} % of one "
             "core | |"]
     f = res["flood"]
-    lines.append(f"| + flood | frames the flood published per s | {f['published_per_s']:,} "
+    lines.append(f"| {flood} | frames the flood published per s | {f['published_per_s']:,} "
                  f"(the tabs' readers skipped {f['frames_skipped_by_readers']:,}) | |")
     lines.append(f"\nworst device-loop lateness since the session started: "
                  f"{f['max_late_ms_so_far']:.1f} ms; the loop ran under SCHED_RR: "
@@ -352,14 +375,19 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=800)
+    ap.add_argument("--flood-hz", type=int, default=10_000,
+                    help="frames per second the flood publishes into the session's hub "
+                         "(ten times a 1 kHz device publishing every sample); 0: as fast as "
+                         "Python can, which takes the interpreter lock from everything else")
     ap.add_argument("--browser-nice", type=int, default=19,
                     help="run the browsers at this niceness (0: as the server)")
     ap.add_argument("--no-deflate", action="store_true",
                     help="serve websockets without permessage-deflate (uvicorn's default "
                          "is on)")
     args = ap.parse_args()
-    if not (1 <= args.browsers <= 10 and 2 <= args.seconds <= 300):
-        raise SystemExit("--browsers 1..10, --seconds 2..300")
+    if not (1 <= args.browsers <= 10 and 2 <= args.seconds <= 300
+            and 0 <= args.flood_hz <= 10_000_000):
+        raise SystemExit("--browsers 1..10, --seconds 2..300, --flood-hz 0..10000000")
     if not os.access(CHROMIUM, os.X_OK):
         raise SystemExit(f"no Chromium at {CHROMIUM} (scripts/ci_chromium.sh installs it)")
     res = run(args)

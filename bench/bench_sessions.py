@@ -5,6 +5,12 @@ Reports the device loops' late chunks (> 5 ms after their deadline), the latency
 device loop publishing a frame to a WebSocket client receiving it, the recording writers' CPU
 per session, and the server process's total CPU. Bounded: it runs --seconds and stops.
 
+Beside the server, one probe process per CPU (pinned to it, SCHED_RR above the loops where
+permitted) wakes every millisecond and notes when it is more than 5 ms late. When every
+probe is late at once, the whole machine stood still (a virtual machine paused by its host,
+say) and no code in the server could have kept its deadline; the late chunks that fall in
+such a stall are reported apart, so a miss can be told from the server's own lateness.
+
     .venv/bin/python bench/bench_sessions.py [--sessions 8] [--subscribers 10] [--seconds 30]
 """
 
@@ -34,6 +40,67 @@ ADMIN = "bench-admin@exotune.local"
 PASSWORD = "bench-password-0123456789"
 API = "/api/v1"
 TASKS = ("vertical", "horizontal", "push")
+
+
+#: The probes' priority: above the device loops (EXOTUNE_SESSION_RT_PRIORITY, 10).
+PROBE_PRIORITY = 50
+PROBE_PERIOD_S = 0.001
+#: A probe wake-up this late is a stall (the loops' own deadline).
+PROBE_LATE_S = 0.005
+
+
+def probe(cpu: int, seconds: float, out: str) -> None:
+    """The probe process: its wake-ups later than PROBE_LATE_S, as (monotonic time of the
+    missed wake-up, lateness in ms) lines in ``out``; the first line says if it ran at
+    real-time priority."""
+    os.sched_setaffinity(0, {cpu})
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(PROBE_PRIORITY))
+        realtime = True
+    except PermissionError:
+        realtime = False
+    stalls: list[tuple[float, float]] = []
+    t = time.monotonic()
+    end = t + seconds
+    while t < end:
+        t += PROBE_PERIOD_S
+        wait = t - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        late = time.monotonic() - t
+        if late > PROBE_LATE_S:
+            stalls.append((t, late * 1e3))
+            t = time.monotonic()
+    Path(out).write_text(f"realtime {int(realtime)}\n" +
+                         "".join(f"{m:.6f} {ms:.3f}\n" for m, ms in stalls))
+
+
+def start_probes(where: str, seconds: float) -> list[tuple[subprocess.Popen[bytes], Path]]:
+    probes = []
+    for cpu in sorted(os.sched_getaffinity(0)):
+        out = Path(where) / f"probe{cpu}.txt"
+        probes.append((subprocess.Popen([sys.executable, __file__, "--probe", str(cpu),
+                                         str(seconds), str(out)]), out))
+    return probes
+
+
+def machine_stalls(probes: list[tuple[subprocess.Popen[bytes], Path]]
+                   ) -> tuple[list[tuple[float, float]], bool]:
+    """The intervals in which every probe was stalled at once, and whether every probe
+    ran at real-time priority (a normal-priority probe is also late when merely busy)."""
+    per_cpu: list[list[tuple[float, float]]] = []
+    realtime = True
+    for proc, out in probes:
+        proc.wait(30)
+        first, *rest = out.read_text().splitlines()
+        realtime &= first == "realtime 1"
+        per_cpu.append([(float(m), float(m) + float(ms) / 1e3)
+                        for m, ms in (line.split() for line in rest)])
+    common = per_cpu[0] if per_cpu else []
+    for other in per_cpu[1:]:
+        common = [(max(a0, b0), min(a1, b1)) for a0, a1 in common for b0, b1 in other
+                  if max(a0, b0) < min(a1, b1)]
+    return common, realtime
 
 
 def free_port() -> int:
@@ -109,6 +176,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                 await asyncio.sleep(1.0)  # let every loop settle before measuring
                 before = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
                     "timing"] for s in ids}
+                probes = start_probes(data, args.seconds + 0.5)
                 cpu0, t0 = cpu_seconds(proc.pid), time.monotonic()
                 latencies: list[float] = []
                 counts: list[int] = []
@@ -122,6 +190,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                     "timing"] for s in ids}
                 for s in ids:
                     await http.post(f"{API}/sessions/{s}/stop", headers=h)
+                stalls, probes_realtime = machine_stalls(probes)
         finally:
             proc.terminate()
             try:
@@ -132,7 +201,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     # a chunk more than RESYNC_S late restarts the schedule and is counted apart; it is late
     resyncs = sum(after[s]["resyncs"] - before[s]["resyncs"] for s in ids)
     late = sum(after[s]["late"] - before[s]["late"] for s in ids) + resyncs
-    window = window_lateness(ids, before, after)
+    window = window_lateness(ids, before, after, stalls)
     rec = [(after[s]["recording_cpu_s"] - before[s]["recording_cpu_s"]) / elapsed * 100
            for s in ids]
     loop = [(after[s]["loop_busy_s"] - before[s]["loop_busy_s"]) / elapsed * 100 for s in ids]
@@ -141,7 +210,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         "sessions": args.sessions, "subscribers": args.subscribers, "rate_hz": args.rate,
         "seconds": round(elapsed, 1), "chunks": chunks, "late_chunks": late,
         "resyncs": resyncs, "late_share_pct": 100 * late / max(1, chunks),
-        **window,
+        **window, "probes_realtime": probes_realtime,
         "max_late_ms_since_start": max(after[s]["max_late_ms"] for s in ids),
         "frames_per_subscriber_per_s": float(np.mean(counts)) / elapsed,
         "latency_ms": {q: float(np.percentile(lat, q)) for q in (50, 95, 99)},
@@ -154,7 +223,8 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
 
 
 def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
-                    after: dict[int, dict[str, Any]]) -> dict[str, Any]:
+                    after: dict[int, dict[str, Any]],
+                    stalls: list[tuple[float, float]]) -> dict[str, Any]:
     """The worst lateness within the measured window, and whether the loops were late
     together (a stall of the whole process) or each on its own.
 
@@ -186,12 +256,22 @@ def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
         else:
             episodes.append((m, {s}))
     together = sum(1 for _, ss in episodes if len(ss) == len(ids))
-    return {"max_late_ms": worst, "max_late_exact": bool(events) and complete,
+    # A late chunk waited from (its start - lateness) to its start; it fell in a machine
+    # stall when that wait overlaps one (1 ms of slack: the probes wake once a millisecond).
+    in_stall = sum(1 for m, ms, _ in events
+                   if any(m - ms / 1e3 < b + 0.001 and a - 0.001 < m for a, b in stalls))
+    return {"machine_stalls": len(stalls),
+            "machine_stall_max_ms": max(((b - a) * 1e3 for a, b in stalls), default=0.0),
+            "late_in_machine_stalls": in_stall,
+            "max_late_ms": worst, "max_late_exact": bool(events) and complete,
             "lateness_hist": dict(zip([*map(str, edges), "inf"], hist, strict=True)),
             "late_episodes": len(episodes), "late_episodes_all_sessions": together}
 
 
 def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--probe":
+        probe(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4])
+        return
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sessions", type=int, default=8)
     ap.add_argument("--subscribers", type=int, default=10)
@@ -220,6 +300,14 @@ def main() -> None:
           f"({res['late_share_pct']:.3f} %), {worst}; {res['late_episodes']} episodes, "
           f"{res['late_episodes_all_sessions']} with all {res['sessions']} loops late | "
           f"< 0.1 %: {ok(res['late_share_pct'] < 0.1)} |")
+    outside = res["late_chunks"] - res["late_in_machine_stalls"]
+    print(f"| machine stalls (every CPU's probe > 5 ms late at once) | "
+          f"{res['machine_stalls']}, longest {res['machine_stall_max_ms']:.1f} ms; late "
+          f"chunks in them: {res['late_in_machine_stalls']} | probes at real-time priority: "
+          f"{'yes' if res['probes_realtime'] else 'no (stalls overstated)'} |")
+    print(f"| late chunks outside machine stalls | {outside} "
+          f"({100 * outside / max(1, res['chunks']):.3f} %) | "
+          f"{'' if res['max_late_exact'] else '(a loop listed only its newest 256)'} |")
     print(f"| telemetry latency device -> WebSocket client | p50 {lat[50]:.1f} ms, p95 "
           f"{lat[95]:.1f} ms, p99 {lat[99]:.1f} ms | p95 <= 20 ms: {ok(lat[95] <= 20)} |")
     print(f"| frames per subscriber per second | {res['frames_per_subscriber_per_s']:.1f} | "
