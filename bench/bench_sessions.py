@@ -85,9 +85,11 @@ def start_probes(where: str, seconds: float) -> list[tuple[subprocess.Popen[byte
 
 
 def machine_stalls(probes: list[tuple[subprocess.Popen[bytes], Path]]
-                   ) -> tuple[list[tuple[float, float]], bool]:
-    """The intervals in which every probe was stalled at once, and whether every probe
-    ran at real-time priority (a normal-priority probe is also late when merely busy)."""
+                   ) -> tuple[list[tuple[float, float]], list[tuple[float, float]], bool]:
+    """The intervals in which every probe was stalled at once, those in which any one was,
+    and whether every probe ran at real-time priority (a normal-priority probe is also late
+    when merely busy). A stall of one CPU matters too: the thread holding the interpreter
+    lock may be the one on it, and then every loop waits."""
     per_cpu: list[list[tuple[float, float]]] = []
     realtime = True
     for proc, out in probes:
@@ -100,7 +102,7 @@ def machine_stalls(probes: list[tuple[subprocess.Popen[bytes], Path]]
     for other in per_cpu[1:]:
         common = [(max(a0, b0), min(a1, b1)) for a0, a1 in common for b0, b1 in other
                   if max(a0, b0) < min(a1, b1)]
-    return common, realtime
+    return common, sorted(i for cpu in per_cpu for i in cpu), realtime
 
 
 def free_port() -> int:
@@ -190,7 +192,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                     "timing"] for s in ids}
                 for s in ids:
                     await http.post(f"{API}/sessions/{s}/stop", headers=h)
-                stalls, probes_realtime = machine_stalls(probes)
+                stalls, cpu_stalls, probes_realtime = machine_stalls(probes)
         finally:
             proc.terminate()
             try:
@@ -201,7 +203,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     # a chunk more than RESYNC_S late restarts the schedule and is counted apart; it is late
     resyncs = sum(after[s]["resyncs"] - before[s]["resyncs"] for s in ids)
     late = sum(after[s]["late"] - before[s]["late"] for s in ids) + resyncs
-    window = window_lateness(ids, before, after, stalls)
+    window = window_lateness(ids, before, after, stalls, cpu_stalls)
     rec = [(after[s]["recording_cpu_s"] - before[s]["recording_cpu_s"]) / elapsed * 100
            for s in ids]
     loop = [(after[s]["loop_busy_s"] - before[s]["loop_busy_s"]) / elapsed * 100 for s in ids]
@@ -224,7 +226,8 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
 
 def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
                     after: dict[int, dict[str, Any]],
-                    stalls: list[tuple[float, float]]) -> dict[str, Any]:
+                    stalls: list[tuple[float, float]],
+                    cpu_stalls: list[tuple[float, float]]) -> dict[str, Any]:
     """The worst lateness within the measured window, and whether the loops were late
     together (a stall of the whole process) or each on its own.
 
@@ -258,11 +261,16 @@ def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
     together = sum(1 for _, ss in episodes if len(ss) == len(ids))
     # A late chunk waited from (its start - lateness) to its start; it fell in a machine
     # stall when that wait overlaps one (1 ms of slack: the probes wake once a millisecond).
-    in_stall = sum(1 for m, ms, _ in events
-                   if any(m - ms / 1e3 < b + 0.001 and a - 0.001 < m for a, b in stalls))
+    def within(spans: list[tuple[float, float]]) -> int:
+        return sum(1 for m, ms, _ in events
+                   if any(m - ms / 1e3 < b + 0.001 and a - 0.001 < m for a, b in spans))
+
     return {"machine_stalls": len(stalls),
             "machine_stall_max_ms": max(((b - a) * 1e3 for a, b in stalls), default=0.0),
-            "late_in_machine_stalls": in_stall,
+            "late_in_machine_stalls": within(stalls),
+            "cpu_stalls": len(cpu_stalls),
+            "cpu_stall_max_ms": max(((b - a) * 1e3 for a, b in cpu_stalls), default=0.0),
+            "late_in_cpu_stalls": within(cpu_stalls),
             "max_late_ms": worst, "max_late_exact": bool(events) and complete,
             "lateness_hist": dict(zip([*map(str, edges), "inf"], hist, strict=True)),
             "late_episodes": len(episodes), "late_episodes_all_sessions": together}
@@ -305,6 +313,9 @@ def main() -> None:
           f"{res['machine_stalls']}, longest {res['machine_stall_max_ms']:.1f} ms; late "
           f"chunks in them: {res['late_in_machine_stalls']} | probes at real-time priority: "
           f"{'yes' if res['probes_realtime'] else 'no (stalls overstated)'} |")
+    print(f"| stalls of one CPU (its probe > 5 ms late) | {res['cpu_stalls']}, longest "
+          f"{res['cpu_stall_max_ms']:.1f} ms; late chunks in them: "
+          f"{res['late_in_cpu_stalls']} | |")
     print(f"| late chunks outside machine stalls | {outside} "
           f"({100 * outside / max(1, res['chunks']):.3f} %) | "
           f"{'' if res['max_late_exact'] else '(a loop listed only its newest 256)'} |")
