@@ -1,5 +1,6 @@
-"""Dashboard benchmark: a 1 kHz simulated session and 5 headless Chromium browsers on the
-dashboard of a real `exotune serve` on 127.0.0.1, for a fixed time; then the same with an
+"""Dashboard benchmark: a 1 kHz simulated session and 5 dashboards (by default 1 headless
+Chromium browser and 4 clients without a browser) on a real `exotune serve` on 127.0.0.1,
+for a fixed time; then the same with an
 unthrottled producer flooding the session's telemetry hub inside the server (by default
 10,000 frames a second, ten times a 1 kHz device publishing every sample; `--flood-hz 0`:
 as fast as Python can).
@@ -11,10 +12,14 @@ newest frame into its hub at the flood's rate. Per browser the benchmark counts 
 reaches the page (an init script wraps the Worker that reads viser's websocket): viser's
 messages, websocket batches and telemetry updates (each redraw carries one readout text),
 and how many of those the page drew (the readout's text changing in the DOM, seen by a
-MutationObserver). The device loop's late chunks come from the session's timing (REST).
-Bounded: every phase runs --seconds.
+MutationObserver). The clients (bench/dashboard_clients.py, one process) log in, open the
+same websocket through the same proxy as a browser and count the readout's updates, but draw
+nothing: five software-WebGL Chromiums saturate this 2-core machine, whose cores the server
+needs, while a clinic's browsers draw on their own computers. The device loop's late chunks
+come from the session's timing (REST). Bounded: every phase runs --seconds.
 
-    .venv/bin/python bench/bench_dashboard.py [--browsers 5] [--seconds 20] [--flood-hz N]
+    .venv/bin/python bench/bench_dashboard.py [--browsers 1] [--clients 4] [--seconds 20]
+                                              [--flood-hz N]
 """
 
 from __future__ import annotations
@@ -205,6 +210,34 @@ def _start_server(tmp: Path, port: int, deflate: bool) -> subprocess.Popen[bytes
     raise SystemExit("the server did not start within 120 s")
 
 
+def _start_clients(tmp: Path, port: int, patient: str,
+                   args: argparse.Namespace) -> subprocess.Popen[bytes]:
+    """The protocol clients (bench/dashboard_clients.py) in a process of their own, once each
+    shows the live readout; they end by themselves after the phases (bounded)."""
+    out = tmp / "clients.json"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "bench" / "dashboard_clients.py"),
+         f"http://127.0.0.1:{port}", ADMIN, PASSWORD, patient, str(args.clients), str(out),
+         str(tmp / "clients.stop"), str(3 * args.seconds + 120)], cwd=ROOT)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        try:
+            counts = json.loads(out.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            counts = []
+        errors = [c["error"] for c in counts if c["error"]]
+        if errors:
+            proc.kill()
+            raise SystemExit(f"a dashboard client failed: {errors[0]}")
+        if counts and all(c["ready"] for c in counts):
+            return proc
+        if proc.poll() is not None:
+            raise SystemExit("the dashboard clients ended before they were ready")
+        time.sleep(0.25)
+    proc.kill()
+    raise SystemExit("the dashboard clients did not show the live readout within 90 s")
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -226,22 +259,39 @@ class Bench:
     def stats(self) -> dict[str, Any]:
         return json.loads((self.tmp / "stats.json").read_text())
 
+    def clients(self) -> list[dict[str, Any]]:
+        """The protocol clients' cumulative counts (none before they start)."""
+        try:
+            return json.loads((self.tmp / "clients.json").read_text())
+        except FileNotFoundError:
+            return []
+
     def measure(self, pages: list[Any], seconds: float) -> dict[str, Any]:
         def pagestats() -> list[dict[str, float]]:
             return [p.evaluate("() => ({...window.__exo})") for p in pages]
 
-        b0, s0, t0 = pagestats(), self.stats(), self.timing()
+        b0, s0, t0, k0 = pagestats(), self.stats(), self.timing(), self.clients()
         c0, w0 = _cpu_s(self.proc.pid), time.monotonic()
         time.sleep(seconds)  # Playwright stays idle: the browsers and the server do the work
         elapsed = time.monotonic() - w0
         b1, s1, t1, c1 = pagestats(), self.stats(), self.timing(), _cpu_s(self.proc.pid)
+        k1 = self.clients()
+        errors = [k["error"] for k in k1 if k["error"]]
+        if errors:
+            raise SystemExit(f"a dashboard client failed: {errors[0]}")
 
         def rate(key: str) -> list[float]:
             return [round((b[key] - a[key]) / elapsed, 1) for a, b in zip(b0, b1, strict=True)]
 
         r0 = s0["renders"] + [0] * (len(s1["renders"]) - len(s0["renders"]))
         chunks, late = t1["chunks"] - t0["chunks"], t1["late"] - t0["late"]
+        def client_rate(key: str) -> list[float]:
+            return [round((b[key] - a[key]) / elapsed, 1) for a, b in zip(k0, k1, strict=True)]
+
         return {"seconds": round(elapsed, 2), "received_per_s": rate("received"),
+                "client_received_per_s": client_rate("received"),
+                "client_messages_per_s": client_rate("messages"),
+                "client_kib_per_s": [round(v / 1024, 1) for v in client_rate("bytes")],
                 "updates_per_s": rate("updates"), "messages_per_s": rate("messages"),
                 "batches_per_s": rate("batches"),
                 "server_redraws_per_s": [round((b - a) / elapsed, 1)
@@ -261,6 +311,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tmp, port = Path(tmp_name), _free_port()
         proc = _start_server(tmp, port, not args.no_deflate)
         browsers: list[Any] = []
+        clients: subprocess.Popen[bytes] | None = None
         try:
             bench = Bench(tmp, port, proc)
             patient = bench.http.get(f"{API}/patients").json()[0]
@@ -298,6 +349,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     raise
                 page.evaluate(COUNT_UPDATES)
                 pages.append(page)
+            if args.clients:
+                clients = _start_clients(tmp, port, patient["code"], args)
             time.sleep(3.0)  # every tab attached and drawing
             steady = bench.measure(pages, args.seconds)
             (tmp / "flood.tmp").write_text(str(args.flood_hz))
@@ -307,6 +360,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             (tmp / "flood").unlink()
             bench.http.post(f"{API}/sessions/{bench.session_id}/stop")
         finally:
+            if clients is not None:
+                (tmp / "clients.stop").touch()
+                try:
+                    clients.wait(10)
+                except subprocess.TimeoutExpired:
+                    clients.kill()
             for browser in browsers:
                 browser.close()
             proc.send_signal(signal.SIGTERM)
@@ -314,7 +373,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    return {"browsers": args.browsers, "flood_hz": args.flood_hz,
+    return {"browsers": args.browsers, "clients": args.clients, "flood_hz": args.flood_hz,
             "viewport": f"{args.width}x{args.height}",
             "browser_nice": args.browser_nice, "websocket_deflate": not args.no_deflate,
             "baseline": baseline, "steady": steady, "flood": flooded}
@@ -329,12 +388,14 @@ def report(res: dict[str, Any]) -> str:
     lines = [f"# bench_dashboard {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, "
              f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
              f"1 simulated session at 1 kHz; {res['browsers']} headless Chromium browsers "
-             f"({res['viewport']}, nice {res['browser_nice']}) on the same machine; "
+             f"({res['viewport']}, nice {res['browser_nice']}) and {res['clients']} "
+             "dashboard clients without a browser (bench/dashboard_clients.py) on the same "
+             "machine; "
              f"websocket permessage-deflate {'on' if res['websocket_deflate'] else 'off'}; "
              f"{res['steady']['seconds']:g} s per phase; load average (1 min) at the end of "
              f"each phase: {res['baseline']['load_average']} / {res['steady']['load_average']}"
              f" / {res['flood']['load_average']}\n",
-             "| phase | measurement | value (per browser: min-max) | target |",
+             "| phase | measurement | value (per dashboard: min-max) | target |",
              "|---|---|---|---|"]
     b = res["baseline"]
     lines += [f"| no browser | device-loop chunks later than 5 ms | {b['late']} of "
@@ -343,13 +404,19 @@ def report(res: dict[str, Any]) -> str:
               "of one core | |"]
     flood = (f"+ flood at {res['flood_hz']:,}/s" if res["flood_hz"] else
              "+ flood, as fast as Python can")
-    for name, r in ((f"{res['browsers']} browsers", res["steady"]), (flood, res["flood"])):
+    dashboards = f"{res['browsers']} browsers + {res['clients']} clients"
+    for name, r in ((dashboards, res["steady"]), (flood, res["flood"])):
+        every = r["received_per_s"] + r["client_received_per_s"]
         lines += [
-            f"| {name} | telemetry updates received per s | {_range(r['received_per_s'])} | "
-            f">= 25: {ok(bool(r['received_per_s']) and min(r['received_per_s']) >= 25)} |",
-            f"| {name} | of them drawn in the page per s | {_range(r['updates_per_s'])} | |",
-            f"| {name} | viser messages / websocket batches per s | "
+            f"| {name} | telemetry updates received per s, every dashboard | {_range(every)}"
+            f" | >= 25: {ok(bool(every) and min(every) >= 25)} |",
+            f"| {name} | of them, in the browsers / in the clients | "
+            f"{_range(r['received_per_s'])} / {_range(r['client_received_per_s'])} | |",
+            f"| {name} | drawn in the browser's page per s | {_range(r['updates_per_s'])} | |",
+            f"| {name} | viser messages / websocket batches per s (browsers) | "
             f"{_range(r['messages_per_s'])} / {_range(r['batches_per_s'])} | |",
+            f"| {name} | viser messages per s / KiB per s (clients) | "
+            f"{_range(r['client_messages_per_s'])} / {_range(r['client_kib_per_s'])} | |",
             f"| {name} | server redraws per tab per s | {_range(r['server_redraws_per_s'])}"
             " | the reader's 30 a second, whatever the producer |",
             f"| {name} | device-loop chunks later than 5 ms | {r['late']} of {r['chunks']} "
@@ -371,7 +438,12 @@ def main() -> int:
         where = Path(sys.argv[2])
         return serve(where / "stats.json", where / "flood", sys.argv[3] == "deflate")
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--browsers", type=int, default=5)
+    ap.add_argument("--browsers", type=int, default=1,
+                    help="headless Chromium browsers on the dashboard (each draws WebGL in "
+                         "software on this machine's cores)")
+    ap.add_argument("--clients", type=int, default=4,
+                    help="dashboard clients without a browser (bench/dashboard_clients.py): "
+                         "the server's side of a browser, without its drawing")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=800)
@@ -385,9 +457,11 @@ def main() -> int:
                     help="serve websockets without permessage-deflate (uvicorn's default "
                          "is on)")
     args = ap.parse_args()
-    if not (1 <= args.browsers <= 10 and 2 <= args.seconds <= 300
+    if not (0 <= args.browsers <= 10 and 0 <= args.clients <= 20
+            and args.browsers + args.clients >= 1 and 2 <= args.seconds <= 300
             and 0 <= args.flood_hz <= 10_000_000):
-        raise SystemExit("--browsers 1..10, --seconds 2..300, --flood-hz 0..10000000")
+        raise SystemExit("--browsers 0..10, --clients 0..20 (at least one dashboard), "
+                         "--seconds 2..300, --flood-hz 0..10000000")
     if not os.access(CHROMIUM, os.X_OK):
         raise SystemExit(f"no Chromium at {CHROMIUM} (scripts/ci_chromium.sh installs it)")
     res = run(args)
