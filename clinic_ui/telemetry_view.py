@@ -320,8 +320,11 @@ class TelemetryView:
             data = np.insert(data, at, filler, axis=1)
             events = np.insert(events, at, np.tile([_EVENT_BELOW, _EVENT_TOP, _EVENT_BELOW],
                                                    len(times)))
-        x = data[_COL["t"]] - now
         self._fit_envelopes(data)
+        # float32 on the wire: half the bytes of every redraw (the plots are most of what a
+        # tab receives) and far more precision than a plot's pixels show.
+        x = (data[_COL["t"]] - now).astype(np.float32)
+        data, events = data.astype(np.float32), events.astype(np.float32)
         for plot, spec in zip(self.plots, PLOTS, strict=True):
             plot.data = (x, *(data[_COL[s.field]] for s in spec.series), events)
         self._dirty_plots = False
