@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from stall_probes import late_within, machine_stalls, start_probes
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -271,11 +272,15 @@ class Bench:
             return [p.evaluate("() => ({...window.__exo})") for p in pages]
 
         b0, s0, t0, k0 = pagestats(), self.stats(), self.timing(), self.clients()
+        probes = start_probes(str(self.tmp), seconds + 0.5)
         c0, w0 = _cpu_s(self.proc.pid), time.monotonic()
         time.sleep(seconds)  # Playwright stays idle: the browsers and the server do the work
         elapsed = time.monotonic() - w0
         b1, s1, t1, c1 = pagestats(), self.stats(), self.timing(), _cpu_s(self.proc.pid)
         k1 = self.clients()
+        stalls, cpu_stalls, probes_realtime = machine_stalls(probes)
+        seen = max((m for m, _ in t0["recent_late"]), default=-float("inf"))
+        events = [(m, ms) for m, ms in t1["recent_late"] if m > seen]
         errors = [k["error"] for k in k1 if k["error"]]
         if errors:
             raise SystemExit(f"a dashboard client failed: {errors[0]}")
@@ -284,7 +289,9 @@ class Bench:
             return [round((b[key] - a[key]) / elapsed, 1) for a, b in zip(b0, b1, strict=True)]
 
         r0 = s0["renders"] + [0] * (len(s1["renders"]) - len(s0["renders"]))
-        chunks, late = t1["chunks"] - t0["chunks"], t1["late"] - t0["late"]
+        chunks = t1["chunks"] - t0["chunks"]
+        # a chunk more than 200 ms late restarts the loop's schedule (a resync): late too
+        late = t1["late"] - t0["late"] + t1["resyncs"] - t0["resyncs"]
         def client_rate(key: str) -> list[float]:
             return [round((b[key] - a[key]) / elapsed, 1) for a, b in zip(k0, k1, strict=True)]
 
@@ -299,6 +306,11 @@ class Bench:
                 "frames_skipped_by_readers": s1["lost"] - s0["lost"],
                 "published_per_s": round((s1["published"] - s0["published"]) / elapsed),
                 "chunks": chunks, "late": late, "late_pct": 100.0 * late / max(1, chunks),
+                "worst_late_ms": max((ms for _, ms in events), default=0.0),
+                "machine_stalls": len(stalls), "cpu_stalls": len(cpu_stalls),
+                "cpu_stall_max_ms": max(((b - a) * 1e3 for a, b in cpu_stalls), default=0.0),
+                "late_in_cpu_stalls": late_within(events, cpu_stalls),
+                "probes_realtime": probes_realtime,
                 "max_late_ms_so_far": t1["max_late_ms"], "realtime": t1["realtime"],
                 "server_cpu_pct_of_one_core": round(100.0 * (c1 - c0) / elapsed, 1),
                 "load_average": round(os.getloadavg()[0], 1)}
@@ -383,6 +395,14 @@ def _range(values: list[float]) -> str:
     return f"{min(values):.1f}-{max(values):.1f}" if values else "-"
 
 
+def _stalls(r: dict[str, Any]) -> str:
+    """The phase's worst lateness and the probes' stalls (bench/stall_probes.py)."""
+    text = (f", worst {r['worst_late_ms']:.1f} ms; CPU stalls {r['cpu_stalls']} (longest "
+            f"{r['cpu_stall_max_ms']:.1f} ms, {r['machine_stalls']} of the whole machine), "
+            f"late chunks in them {r['late_in_cpu_stalls']}")
+    return text if r["probes_realtime"] else text + " (probes not real-time: overstated)"
+
+
 def report(res: dict[str, Any]) -> str:
     ok = lambda c: "met" if c else "NOT MET"  # noqa: E731
     lines = [f"# bench_dashboard {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, "
@@ -399,7 +419,7 @@ def report(res: dict[str, Any]) -> str:
              "|---|---|---|---|"]
     b = res["baseline"]
     lines += [f"| no browser | device-loop chunks later than 5 ms | {b['late']} of "
-              f"{b['chunks']} ({b['late_pct']:.3f} %) | (this machine) |",
+              f"{b['chunks']} ({b['late_pct']:.3f} %){_stalls(b)} | (this machine) |",
               f"| no browser | server process CPU | {b['server_cpu_pct_of_one_core']:.0f} % "
               "of one core | |"]
     flood = (f"+ flood at {res['flood_hz']:,}/s" if res["flood_hz"] else
@@ -420,7 +440,7 @@ def report(res: dict[str, Any]) -> str:
             f"| {name} | server redraws per tab per s | {_range(r['server_redraws_per_s'])}"
             " | the reader's 30 a second, whatever the producer |",
             f"| {name} | device-loop chunks later than 5 ms | {r['late']} of {r['chunks']} "
-            f"({r['late_pct']:.3f} %) | < 0.1 %: {ok(r['late_pct'] < 0.1)} |",
+            f"({r['late_pct']:.3f} %){_stalls(r)} | < 0.1 %: {ok(r['late_pct'] < 0.1)} |",
             f"| {name} | server process CPU | {r['server_cpu_pct_of_one_core']:.0f} % of one "
             "core | |"]
     f = res["flood"]

@@ -34,75 +34,13 @@ from typing import Any
 import httpx
 import numpy as np
 import websockets
+from stall_probes import late_within, machine_stalls, start_probes
 
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN = "bench-admin@exotune.local"
 PASSWORD = "bench-password-0123456789"
 API = "/api/v1"
 TASKS = ("vertical", "horizontal", "push")
-
-
-#: The probes' priority: above the device loops (EXOTUNE_SESSION_RT_PRIORITY, 10).
-PROBE_PRIORITY = 50
-PROBE_PERIOD_S = 0.001
-#: A probe wake-up this late is a stall (the loops' own deadline).
-PROBE_LATE_S = 0.005
-
-
-def probe(cpu: int, seconds: float, out: str) -> None:
-    """The probe process: its wake-ups later than PROBE_LATE_S, as (monotonic time of the
-    missed wake-up, lateness in ms) lines in ``out``; the first line says if it ran at
-    real-time priority."""
-    os.sched_setaffinity(0, {cpu})
-    try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(PROBE_PRIORITY))
-        realtime = True
-    except PermissionError:
-        realtime = False
-    stalls: list[tuple[float, float]] = []
-    t = time.monotonic()
-    end = t + seconds
-    while t < end:
-        t += PROBE_PERIOD_S
-        wait = t - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        late = time.monotonic() - t
-        if late > PROBE_LATE_S:
-            stalls.append((t, late * 1e3))
-            t = time.monotonic()
-    Path(out).write_text(f"realtime {int(realtime)}\n" +
-                         "".join(f"{m:.6f} {ms:.3f}\n" for m, ms in stalls))
-
-
-def start_probes(where: str, seconds: float) -> list[tuple[subprocess.Popen[bytes], Path]]:
-    probes = []
-    for cpu in sorted(os.sched_getaffinity(0)):
-        out = Path(where) / f"probe{cpu}.txt"
-        probes.append((subprocess.Popen([sys.executable, __file__, "--probe", str(cpu),
-                                         str(seconds), str(out)]), out))
-    return probes
-
-
-def machine_stalls(probes: list[tuple[subprocess.Popen[bytes], Path]]
-                   ) -> tuple[list[tuple[float, float]], list[tuple[float, float]], bool]:
-    """The intervals in which every probe was stalled at once, those in which any one was,
-    and whether every probe ran at real-time priority (a normal-priority probe is also late
-    when merely busy). A stall of one CPU matters too: the thread holding the interpreter
-    lock may be the one on it, and then every loop waits."""
-    per_cpu: list[list[tuple[float, float]]] = []
-    realtime = True
-    for proc, out in probes:
-        proc.wait(30)
-        first, *rest = out.read_text().splitlines()
-        realtime &= first == "realtime 1"
-        per_cpu.append([(float(m), float(m) + float(ms) / 1e3)
-                        for m, ms in (line.split() for line in rest)])
-    common = per_cpu[0] if per_cpu else []
-    for other in per_cpu[1:]:
-        common = [(max(a0, b0), min(a1, b1)) for a0, a1 in common for b0, b1 in other
-                  if max(a0, b0) < min(a1, b1)]
-    return common, sorted(i for cpu in per_cpu for i in cpu), realtime
 
 
 def free_port() -> int:
@@ -262,8 +200,7 @@ def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
     # A late chunk waited from (its start - lateness) to its start; it fell in a machine
     # stall when that wait overlaps one (1 ms of slack: the probes wake once a millisecond).
     def within(spans: list[tuple[float, float]]) -> int:
-        return sum(1 for m, ms, _ in events
-                   if any(m - ms / 1e3 < b + 0.001 and a - 0.001 < m for a, b in spans))
+        return late_within([(m, ms) for m, ms, _ in events], spans)
 
     return {"machine_stalls": len(stalls),
             "machine_stall_max_ms": max(((b - a) * 1e3 for a, b in stalls), default=0.0),
@@ -277,9 +214,6 @@ def window_lateness(ids: list[int], before: dict[int, dict[str, Any]],
 
 
 def main() -> None:
-    if len(sys.argv) == 5 and sys.argv[1] == "--probe":
-        probe(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4])
-        return
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sessions", type=int, default=8)
     ap.add_argument("--subscribers", type=int, default=10)
@@ -319,6 +253,9 @@ def main() -> None:
     print(f"| late chunks outside machine stalls | {outside} "
           f"({100 * outside / max(1, res['chunks']):.3f} %) | "
           f"{'' if res['max_late_exact'] else '(a loop listed only its newest 256)'} |")
+    alone = res["late_chunks"] - res["late_in_cpu_stalls"]
+    print(f"| late chunks outside every stall (of the machine or of one CPU) | {alone} "
+          f"({100 * alone / max(1, res['chunks']):.3f} %) | |")
     print(f"| telemetry latency device -> WebSocket client | p50 {lat[50]:.1f} ms, p95 "
           f"{lat[95]:.1f} ms, p99 {lat[99]:.1f} ms | p95 <= 20 ms: {ok(lat[95] <= 20)} |")
     print(f"| frames per subscriber per second | {res['frames_per_subscriber_per_s']:.1f} | "
