@@ -13,12 +13,14 @@ from clinic_ui import tickets
 from clinic_ui.context import ClientContext, Viewer
 from clinic_ui.state import UiState
 from clinic_ui.views import ViewFactory
-from clinic_ui.viser_hook import check_viser_version, request_header
+from clinic_ui.viser_hook import check_viser_version, close, request_header
 from clinic_ui.workspace import Workspace
 from server.users.models import User
 
 log = logging.getLogger(__name__)
 BRAND = (38, 128, 194)
+#: Close code for a connection whose identity was not verified (policy violation).
+CLOSE_UNVERIFIED = 1008
 
 
 class Dashboard:
@@ -74,8 +76,14 @@ class Dashboard:
     def _connect(self, client: viser.ClientHandle) -> None:
         viewer = self.viewer_of(client)
         if viewer is None:
-            # Reached viser without the proxy (or with a spent ticket): nothing to see here.
+            # Reached viser without the proxy (or with a spent ticket): refused. Closing, not
+            # only building nothing: an open connection would go on receiving whatever viser
+            # sends every client, and another process on this machine could hold it open.
             client.gui.add_markdown("Open exotune through its login page.")
+            assert self.server is not None
+            if not close(self.server, client, CLOSE_UNVERIFIED,
+                         "open exotune through its login page"):
+                log.warning("could not close the unverified viser client %s", client.client_id)
             return
         ctx = ClientContext(client, viewer, self.state)
         self._set_camera(client)

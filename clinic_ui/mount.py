@@ -13,7 +13,7 @@ from clinic_ui import login_routes, proxy
 from clinic_ui.config import DashboardSettings
 from clinic_ui.dashboard import Dashboard
 from clinic_ui.login_routes import CHANNEL
-from clinic_ui.logins import Login
+from clinic_ui.logins import DEACTIVATED, Login
 from clinic_ui.state import UiState
 from clinic_ui.views import ViewFactory, default_views
 from server.audit.service import record
@@ -35,6 +35,12 @@ def mount(app: FastAPI, settings: Settings, *, ui: DashboardSettings | None = No
     dashboard = Dashboard(state, views if views is not None else default_views())
     app.state.dashboard = dashboard
     state.logins.on_end(lambda login, reason: _audit_end(state, login, reason))
+    # A deactivated user's open tabs close at once (the proxy closes a login's websockets when
+    # it ends), not at their next click: live views keep streaming without one.
+    hooks = getattr(app.state, "on_user_deactivated", None)
+    if hooks is None:
+        hooks = app.state.on_user_deactivated = []
+    hooks.append(lambda user_id: state.logins.end_user(user_id, DEACTIVATED))
     app.include_router(login_routes.router)
     app.include_router(proxy.router)
 

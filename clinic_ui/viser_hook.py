@@ -6,11 +6,14 @@ Its websocket server (``viser.infra.WebsockServer``, on the ``websockets`` packa
 live ``websockets.asyncio.server.ServerConnection`` in ``_live_connections[client_id]``, set
 before any connect callback runs; the connection's ``request`` carries the path and headers.
 This module reads exactly that and fails closed: anything unexpected gives None, and a client
-without a request gets no dashboard. ``check_viser_version`` refuses other viser versions at
-start-up rather than risk a silent change of that internal.
+without a request gets no dashboard; ``close`` ends such a connection through the same object
+(viser has no call to drop one client). ``check_viser_version`` refuses other viser versions
+at start-up rather than risk a silent change of that internal.
 """
 
 from __future__ import annotations
+
+import asyncio
 
 import viser
 from websockets.http11 import Request
@@ -27,14 +30,27 @@ def check_viser_version() -> None:
             f"install viser=={VISER_VERSION} (pyproject pins it)")
 
 
-def connection_request(server: viser.ViserServer, client: viser.ClientHandle) -> Request | None:
-    """The HTTP request that opened ``client``'s websocket, or None if it cannot be read."""
+def _connection(server: viser.ViserServer, client: viser.ClientHandle) -> object | None:
     websock = getattr(server, "_websock_server", None)
     live = getattr(websock, "_live_connections", None)
-    if not isinstance(live, dict):
-        return None
-    request = getattr(live.get(client.client_id), "request", None)
+    return live.get(client.client_id) if isinstance(live, dict) else None
+
+
+def connection_request(server: viser.ViserServer, client: viser.ClientHandle) -> Request | None:
+    """The HTTP request that opened ``client``'s websocket, or None if it cannot be read."""
+    request = getattr(_connection(server, client), "request", None)
     return request if isinstance(request, Request) else None
+
+
+def close(server: viser.ViserServer, client: viser.ClientHandle, code: int,
+          reason: str) -> bool:
+    """Close ``client``'s websocket with ``code`` (from any thread); False if it cannot be."""
+    close = getattr(_connection(server, client), "close", None)
+    loop = getattr(getattr(server, "_websock_server", None), "_background_event_loop", None)
+    if close is None or not isinstance(loop, asyncio.AbstractEventLoop) or loop.is_closed():
+        return False
+    asyncio.run_coroutine_threadsafe(close(code, reason), loop)
+    return True
 
 
 def request_header(server: viser.ViserServer, client: viser.ClientHandle,

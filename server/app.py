@@ -5,12 +5,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
@@ -18,7 +19,7 @@ from fastapi.responses import JSONResponse, Response
 from sqlalchemy import text
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.audit.endpoints import router as audit_router
 from server.core.config import Settings
@@ -59,20 +60,75 @@ class LoginLimits:
 
 
 class BodyLimit:
-    """Refuse request bodies above MAX_BODY with 413 before reading them."""
+    """Refuse request bodies above MAX_BODY with 413: at once when Content-Length says so, and
+    as soon as a body sent without one (chunked) grows past it, before any route has it."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http":
-            for name, value in scope.get("headers", []):
-                if name == b"content-length" and value.isdigit() and int(value) > MAX_BODY:
-                    response = JSONResponse({"detail": f"request body over {MAX_BODY} bytes"},
-                                            status_code=413)
-                    await response(scope, receive, send)
-                    return
-        await self.app(scope, receive, send)
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length" and value.isdigit() and int(value) > MAX_BODY:
+                await _too_large(scope, receive, send)
+                return
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > MAX_BODY:
+                    # FastAPI's HTTPException: FastAPI re-raises it where it reads a body (JSON
+                    # or form; any other error there becomes a 400) and the handler answers.
+                    raise HTTPException(413, f"request body over {MAX_BODY} bytes")
+            return message
+
+        await self.app(scope, counted, send)
+
+
+async def _too_large(scope: Scope, receive: Receive, send: Send) -> None:
+    response = JSONResponse({"detail": f"request body over {MAX_BODY} bytes"}, status_code=413)
+    await response(scope, receive, send)
+
+
+#: Credentials in a URL's query: the telemetry websocket takes its token there (a browser cannot
+#: set headers on a websocket), and servers log every request's path with its query.
+_SECRET_QUERY = re.compile(r"(?i)([?&](?:access_token|token|ticket|password|secret)=)[^&\s\"]*")
+#: A JWT anywhere (three base64url parts, the first an encoded '{"').
+_JWT = re.compile(r"eyJ[\w-]{4,}\.[\w-]{4,}\.[\w-]*")
+#: The loggers that write request lines (uvicorn's access log; websocket handshakes go to its
+#: error log).
+REQUEST_LOGGERS = ("uvicorn", "uvicorn.access", "uvicorn.error")
+
+
+def redact(text: str) -> str:
+    """``text`` with credentials in query strings and anything shaped like a JWT replaced."""
+    return _JWT.sub("[redacted]", _SECRET_QUERY.sub(r"\1[redacted]", text))
+
+
+class RedactSecrets(logging.Filter):
+    """Removes credentials from the request lines servers log (the record's message and its
+    arguments: uvicorn passes the path as an argument)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
+def redact_request_logs() -> None:
+    """Install :class:`RedactSecrets` on the request loggers (once). A filter on the logger
+    survives uvicorn's logging set-up, which replaces handlers but keeps filters."""
+    for name in REQUEST_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactSecrets) for f in logger.filters):
+            logger.addFilter(RedactSecrets())
 
 
 def json_safe(value: Any) -> Any:
@@ -106,6 +162,7 @@ def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
 def create_app(settings: Settings | None = None, *, migrate: bool | None = None) -> FastAPI:
     """The app on ``settings``' database; the embedded default migrates itself."""
     settings = settings if settings is not None else Settings()
+    redact_request_logs()
     engine = make_engine(settings.url)
     if migrate if migrate is not None else settings.embedded:
         upgrade(engine)
@@ -138,6 +195,9 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     app.state.login_limits = LoginLimits(
         SlidingWindow(settings.login_max_failures_per_account, settings.login_window_s),
         SlidingWindow(settings.login_max_attempts_per_address, 60.0))
+    #: Called with a user's id once an admin has deactivated them: what else holds a login of
+    #: theirs (the dashboard) ends it. Tokens need nothing: every request re-reads the user.
+    app.state.on_user_deactivated = []
     app.add_middleware(BodyLimit)
     for router in (users_router, patients_router, profiles_router, audit_router,
                    sessions_router, devices_router, experiments_router):

@@ -59,6 +59,24 @@ CSV_VERSION = 1
 _META_KEYS = ("session_id", "stream", "patient_code", "started_at", "rate_hz", "samples", "t0")
 
 
+#: An email address in free text (an event's reason, a marker's note).
+_EMAIL = re.compile(r"[^\s@<>()\[\]\"',;:]+@[^\s@<>()\[\]\"',;:]+\.[A-Za-z]{2,}")
+
+
+def _without_emails(value: object) -> object:
+    """``value`` (an event's data) with email addresses replaced: an export names the patient by
+    code and people by user id (each event has one), never by address. Events are written by
+    the session code and by people (reasons, marker notes), so this is the one place that can
+    promise it."""
+    if isinstance(value, str):
+        return _EMAIL.sub("[email]", value)
+    if isinstance(value, dict):
+        return {k: _without_emails(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_without_emails(v) for v in value]
+    return value
+
+
 def _unit(name: str, units: Mapping[str, str] | None) -> str:
     if units is not None and name in units:
         return units[name]
@@ -97,7 +115,8 @@ def csv_header(recording: Recording, units: Mapping[str, str] | None = None) -> 
     parts += [_record("gap", g.first_seq, g.last_seq, _opt(g.after_t), _opt(g.before_t),
                       _opt(g.samples)) for g in recording.gaps]
     parts += [_record("event", repr(e.t), e.at.isoformat(), e.kind, _opt(e.user_id),
-                      json.dumps(e.data, sort_keys=True)) for e in recording.events]
+                      json.dumps(_without_emails(e.data), sort_keys=True))
+              for e in recording.events]
     parts.append(",".join(recording.channels) + "\n")
     return "".join(parts)
 
@@ -438,7 +457,8 @@ def _runs_of(mask: np.ndarray, merge: int) -> list[tuple[int, int]]:
 def _event_text(e: RecordedEvent) -> str:
     text = e.kind
     if e.data:
-        text += " " + json.dumps(e.data, sort_keys=True, separators=(",", ":"))
+        text += " " + json.dumps(_without_emails(e.data), sort_keys=True,
+                                 separators=(",", ":"))
     if e.user_id is not None:
         text += f" user={e.user_id}"
     return text

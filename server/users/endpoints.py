@@ -86,9 +86,13 @@ def read_user(user_id: IdPath, _: AdminUser, db: SessionDep) -> UserOut:
                          409: {"model": Problem, "description": "not allowed"}})
 def update_user(user_id: IdPath, data: UserUpdate, actor: AdminUser, db: SessionDep,
                 request: Request) -> UserOut:
-    user = service.update_user(db, service.get_user(db, user_id), data, actor,
-                               client_address(request))
+    user = service.get_user(db, user_id)
+    was_active = user.is_active
+    user = service.update_user(db, user, data, actor, client_address(request))
     db.commit()
+    if was_active and not user.is_active:
+        for hook in getattr(request.app.state, "on_user_deactivated", ()):
+            hook(user.id)
     return service.user_out(db, user)
 
 
