@@ -23,7 +23,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.audit.endpoints import router as audit_router
 from server.core.config import Settings
-from server.core.db import make_engine, make_sessionmaker
+from server.core.db import UNAVAILABLE, database_unavailable, make_engine, make_sessionmaker
 from server.core.migrate import is_current, upgrade
 from server.core.ratelimit import SlidingWindow
 from server.experiments.endpoints import recover as recover_experiments
@@ -214,6 +214,9 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))},
                             status_code=422)
+
+    for unavailable in UNAVAILABLE:  # the database went away: 503, not a 500 traceback
+        app.add_exception_handler(unavailable, database_unavailable)
 
     @app.exception_handler(CheckError)
     async def _check_failed(_: Request, exc: CheckError) -> JSONResponse:

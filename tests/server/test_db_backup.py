@@ -82,8 +82,8 @@ def rows(db: Path, sql: str) -> list[tuple]:
 # -- backup -------------------------------------------------------------------------------
 
 
-def test_backup_while_writes_go_on_is_a_consistent_openable_copy(data_dir, tmp_path,
-                                                                 capsys) -> None:
+def test_backup_while_writes_go_on_is_a_consistent_openable_copy(data_dir, tmp_path, capsys,
+                                                                 monkeypatch) -> None:
     db = data_dir / "exotune.db"
     engine = make_engine(f"sqlite:///{db}")  # the server's kind of engine: WAL, pooled
     with engine.begin() as conn:
@@ -116,6 +116,17 @@ def test_backup_while_writes_go_on_is_a_consistent_openable_copy(data_dir, tmp_p
         except BaseException as exc:  # reported by the test below
             failures.append(exc)
 
+    during: list[int] = []  # the writer's commits while each copy was being made
+    copy = bk._copy
+
+    def timed_copy(src, target):
+        start = commits[0]
+        try:
+            return copy(src, target)
+        finally:
+            during.append(commits[0] - start)
+
+    monkeypatch.setattr(bk, "_copy", timed_copy)
     thread = threading.Thread(target=writer, daemon=True)
     thread.start()
     copies = []
@@ -136,8 +147,8 @@ def test_backup_while_writes_go_on_is_a_consistent_openable_copy(data_dir, tmp_p
         thread.join(10)
         engine.dispose()
     assert not failures, failures
-    assert any(after > before for _, before, after in copies), \
-        "no write landed while a backup ran: the test proves nothing"
+    assert len(during) == 3 and sum(during) > 0, \
+        f"no write landed while a copy was made ({during}): the test proves nothing"
     for dest, before, after in copies:
         assert not Path(f"{dest}-wal").exists()  # one self-contained file
         assert rows(dest, "PRAGMA integrity_check") == [("ok",)]
