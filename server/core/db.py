@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import sqlite3
@@ -11,11 +12,16 @@ from collections.abc import Iterator
 from datetime import UTC, datetime
 from typing import Any
 
+from fastapi import Request
+from fastapi.responses import JSONResponse
 from sqlalchemy import DateTime, MetaData, create_engine, event
+from sqlalchemy import exc as sa_exc
 from sqlalchemy.engine import Connection, Dialect, Engine, make_url
 from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
+
+log = logging.getLogger(__name__)
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -152,6 +158,8 @@ def _serialised_connection(lock: threading.Lock) -> type[sqlite3.Connection]:
 
 #: A pooled PostgreSQL connection idle for longer than this is pinged before use.
 PING_AFTER_IDLE_S = 5.0
+#: Seconds a new PostgreSQL connection may take (libpq's connect_timeout) unless the URL says.
+PG_CONNECT_TIMEOUT_S = 5
 
 
 def make_engine(url: str) -> Engine:
@@ -177,7 +185,11 @@ def make_engine(url: str) -> Engine:
     # invalidates the whole pool on the first disconnect error; the ping is kept for
     # connections that sat idle, where a database restart would otherwise fail the first
     # request after it.
-    engine = create_engine(url, pool_size=10, max_overflow=20)
+    # A database that does not answer (a dropped network, a host that is down) would leave a
+    # new connection waiting for ever, and the request with it: give up after a while (503).
+    connect_args = {} if "connect_timeout" in make_url(url).query else {
+        "connect_timeout": PG_CONNECT_TIMEOUT_S}
+    engine = create_engine(url, pool_size=10, max_overflow=20, connect_args=connect_args)
 
     @event.listens_for(engine, "checkin")
     def _idle_from(_dbapi_conn, record) -> None:  # noqa: ANN001
@@ -210,10 +222,66 @@ def read_connection(engine: Engine) -> Connection:
     return conn
 
 
+class DbSession(Session):
+    """A Session whose ``close`` does not fail when its connection has died.
+
+    Closing a session that began a transaction sends a ROLLBACK; on a connection the
+    database dropped that raises, although nothing is left to undo and SQLAlchemy has
+    already given the connection up. Raised from a request's teardown, after its response
+    was sent, it broke the client's keep-alive connection; raised from a ``with`` block, it
+    hid the error that ended it."""
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except UNAVAILABLE as exc:
+            log.warning("closed a database session whose connection had failed: %s",
+                        unavailable_reason(exc))
+
+
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
-    return sessionmaker(bind=engine, expire_on_commit=False)
+    return sessionmaker(bind=engine, expire_on_commit=False, class_=DbSession)
 
 
 def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
     with factory() as session:
         yield session
+
+
+# --- the database is away --------------------------------------------------------------------
+
+#: Errors that say the database cannot serve now (unreachable, its connection broke, its disk
+#: is full or it is locked, the pool has no connection to give) rather than that it refused
+#: this request's data; the same request may succeed later.
+UNAVAILABLE: tuple[type[Exception], ...] = (
+    sa_exc.OperationalError, sa_exc.InterfaceError, sa_exc.TimeoutError, DisconnectionError)
+#: Seconds a client is asked to wait before trying again.
+RETRY_AFTER_S = 2
+
+
+def unavailable_reason(exc: BaseException) -> str:
+    """What an UNAVAILABLE error means, in a few words (never its SQL or parameters)."""
+    text = str(getattr(exc, "orig", None) or "").lower()
+    if "disk is full" in text or "no space" in text or "quota" in text:
+        return "the database cannot write: its disk is full"
+    if "readonly" in text or "read-only" in text:
+        return "the database cannot write: its storage is read-only"
+    if "locked" in text or "busy" in text:
+        return "the database is busy"
+    if isinstance(exc, sa_exc.TimeoutError):
+        return "no database connection became free in time"
+    return "the database is unavailable"
+
+
+async def database_unavailable(request: Request, exc: Exception) -> JSONResponse:
+    """An UNAVAILABLE error as 503 with a problem body and Retry-After, not a 500 with a
+    traceback; logged in one line (the driver's message only: the SQL and its parameters may
+    hold a patient's data)."""
+    reason = unavailable_reason(exc)
+    orig = getattr(exc, "orig", None) or exc
+    first = (str(orig).strip().splitlines() or [""])[0][:200]
+    log.warning("%s %s: %s (%s: %s)", request.method, request.url.path, reason,
+                type(orig).__name__, first)
+    return JSONResponse({"detail": f"{reason}; the request may not have been carried out: "
+                                   f"try again in a few seconds"},
+                        status_code=503, headers={"Retry-After": str(RETRY_AFTER_S)})

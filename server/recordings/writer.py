@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import exc as sa_exc
-from sqlalchemy import insert
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from server.recordings.models import RecordingChunk, SessionEvent
@@ -123,6 +123,8 @@ class WriterStats:
     peak_pending_chunks: int
     failures: int  # failed database attempts (each retried or, if fatal, ending the writing)
     writer_cpu_s: float  # CPU time the writer thread spent writing
+    failing: bool = False  # the last attempt failed and is being retried (the database away)
+    fatal: bool = False  # the writing ended for good
 
 
 @dataclass
@@ -175,6 +177,7 @@ class _State:
         self.samples_dropped = 0
         self.events_dropped = 0
         self.failures = 0
+        self.failing = False
         self.cpu_s = 0.0
         self.chunker: Chunker | None = None
         self.thread: threading.Thread | None = None
@@ -195,7 +198,8 @@ class _State:
             return WriterStats(self.samples_appended, self.chunks_written, self.samples_written,
                                self.events_written, self.chunks_dropped, self.samples_dropped,
                                self.events_dropped, self.pending_chunks, self.pending_events,
-                               self.peak_pending, self.failures, self.cpu_s)
+                               self.peak_pending, self.failures, self.cpu_s, self.failing,
+                               self.fatal)
 
 
 # Writers alive in this process: at interpreter exit their queues are written out (the
@@ -545,7 +549,10 @@ def _run(state: _State, sessions: Callable[[], Session], session_id: int, stream
                         batch.append(item)
             started = time.thread_time()
             try:
-                _write(sessions, session_id, stream, n_channels, batch)
+                # After a failure the batch may have been committed all the same (the
+                # connection broke after the database took the COMMIT): the retry skips what
+                # is stored, instead of failing for good on a duplicate seq.
+                _write(sessions, session_id, stream, n_channels, batch, verify=failing)
             except Exception as e:
                 with state.cond:
                     state.failures += 1
@@ -555,9 +562,11 @@ def _run(state: _State, sessions: Callable[[], Session], session_id: int, stream
                     return
                 if not failing:
                     failing = True
+                    with state.cond:
+                        state.failing = True
                     err = RecordingWriteError(
                         f"writing the recording of session {session_id} failed; retrying "
-                        f"(chunks wait in memory, up to {state.max_chunks} s): {e}")
+                        f"(chunks wait in memory, up to {state.max_chunks} s): {_reason(e)}")
                     err.__cause__ = e
                     state.report(err)
                 with state.cond:
@@ -571,6 +580,7 @@ def _run(state: _State, sessions: Callable[[], Session], session_id: int, stream
                 log.warning("recording of session %d: the database answers again", session_id)
             backoff = 0.05
             with state.cond:
+                state.failing = False
                 state.cpu_s += time.thread_time() - started
                 for item in batch:
                     state.items.popleft()
@@ -590,9 +600,14 @@ def _run(state: _State, sessions: Callable[[], Session], session_id: int, stream
 
 
 def _write(sessions: Callable[[], Session], session_id: int, stream: str, n_channels: int,
-           batch: list[Chunk | _EventItem]) -> None:
+           batch: list[Chunk | _EventItem], verify: bool = False) -> None:
+    """Insert ``batch`` in one transaction. ``verify``: first leave out what an earlier try
+    stored already (a chunk with this seq and the same payload; an event with the same time,
+    kind and data); a different chunk under this seq still fails as a duplicate."""
     with sessions() as db:
         for item in batch:
+            if verify and _stored(db, session_id, stream, item):
+                continue
             if isinstance(item, Chunk):
                 db.execute(insert(RecordingChunk).values(
                     session_id=session_id, stream=stream, seq=item.seq, t0=item.t0,
@@ -603,6 +618,26 @@ def _write(sessions: Callable[[], Session], session_id: int, stream: str, n_chan
                     session_id=session_id, t=item.t, at=item.at, kind=item.kind,
                     data=item.data, user_id=item.user_id))
         db.commit()
+
+
+def _reason(e: Exception) -> str:
+    """The database's own message, without the SQL and parameters SQLAlchemy adds (a
+    chunk's payload among them)."""
+    orig = getattr(e, "orig", None)
+    return str(orig).strip() if orig is not None else str(e)
+
+
+def _stored(db: Session, session_id: int, stream: str, item: Chunk | _EventItem) -> bool:
+    if isinstance(item, Chunk):
+        payload = db.scalar(select(RecordingChunk.payload).where(
+            RecordingChunk.session_id == session_id, RecordingChunk.stream == stream,
+            RecordingChunk.seq == item.seq))
+        return payload is not None and bytes(payload) == item.data.astype(
+            PAYLOAD_DTYPE, copy=False).tobytes()
+    return db.scalar(select(SessionEvent.id).where(
+        SessionEvent.session_id == session_id, SessionEvent.kind == item.kind,
+        SessionEvent.t == item.t, SessionEvent.at == item.at,
+        SessionEvent.data == item.data).limit(1)) is not None
 
 
 def _fail(state: _State, session_id: int, e: Exception) -> None:
@@ -625,6 +660,6 @@ def _fail(state: _State, session_id: int, e: Exception) -> None:
         state.cond.notify_all()
     err = RecordingDataLost(f"writing the recording of session {session_id} failed for good "
                             f"({lost_chunks} chunks and {lost_events} events lost, later ones "
-                            f"will be dropped): {e}")
+                            f"will be dropped): {_reason(e)}")
     err.__cause__ = e
     state.report(err)

@@ -9,20 +9,23 @@ import json
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, status
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, status
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import Response, StreamingResponse
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from sqlalchemy import select
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from server.audit.service import record
+from server.core.db import UNAVAILABLE, utcnow
 from server.core.deps import (
     CurrentUser,
     EditorUser,
     SessionDep,
     TokenFirstRoute,
     client_address,
+    oauth2,
     user_for,
+    user_id_for,
 )
 from server.core.schemas import (
     BODY_ERRORS,
@@ -38,6 +41,7 @@ from server.patients.models import Patient
 from server.patients.service import get_visible, visible
 from server.recordings.export import export_edf, export_filename, iter_csv
 from server.recordings.reader import Recording, RecordingCorrupt, read_recording
+from server.sessions import service
 from server.sessions.manager import SessionManager, session_for
 from server.sessions.models import FINAL_STATUSES, DeviceSession
 from server.sessions.runtime import SessionError
@@ -160,24 +164,52 @@ def stop_session(session_id: IdPath, user: EditorUser, db: SessionDep,
     return _out(row, mgr)
 
 
-@router.post("/{session_id}/estop", response_model=SessionOut, responses=ACT)
-def estop_session(session_id: IdPath, user: CurrentUser, db: SessionDep,
-                  request: Request) -> SessionOut:
+ESTOP_WITHOUT_DATABASE = {202: {"model": Problem, "description": (
+    "the database is unavailable, and the e-stop was applied all the same: the device is in "
+    "standby; its audit entry is written once the database is back")}}
+
+
+@router.post("/{session_id}/estop", response_model=SessionOut,
+             responses={**ACT, **ESTOP_WITHOUT_DATABASE})
+def estop_session(session_id: IdPath, db: SessionDep, request: Request,
+                  token: Annotated[str | None, Depends(oauth2)]) -> Any:
     """Emergency stop: the device is in standby within one chunk (10 ms) when this answers.
     Any user who can see the session may press it, viewers included; leaving standby
-    needs an explicit resume by a clinician."""
-    row = session_for(db, user, session_id)
+    needs an explicit resume by a clinician.
+
+    It does not wait for the database: when the database is unavailable, a valid login
+    (its signature and expiry; the account and care team cannot be read then) e-stops a
+    session running here all the same and gets 202; the audit entry follows once the
+    database is back. Making a device safe must not depend on the database."""
     mgr = manager_of(request)
-    live = _live(mgr, row)
-    before = live.snapshot()
+    settings = request.app.state.settings
     try:
-        live.estop(user.id)
-    except SessionError as exc:
-        raise _conflict(exc) from None
-    _audit(db, row, user, "session.estop", request,
-           old={"status": before.status, "mode": before.mode},
-           new={"status": "standby", "mode": "standby"})
+        user = user_for(db, settings, token)
+        row = session_for(db, user, session_id)
+    except UNAVAILABLE:
+        user_id = user_id_for(settings, token)  # 401 for a missing or bad token
+        live = mgr.get(session_id)
+        if live is None or not live.alive:
+            raise  # nothing of that id runs here: 503
+        before = live.snapshot()
+        at = utcnow()
+        try:
+            live.estop(user_id)
+        except SessionError as exc:
+            raise _conflict(exc) from None
+        service.audit_later(request.app.state.engine, at, service.estop_audit(
+            session_id, user_id, client_address(request), before))
+        return _estopped_without_database(session_id)
+    _live(mgr, row)
+    if not service.estop(db, mgr, row, user, client_address(request)):
+        return _estopped_without_database(session_id)
     return _out(row, mgr)
+
+
+def _estopped_without_database(session_id: int) -> JSONResponse:
+    return JSONResponse({"detail": f"e-stop applied: session {session_id} is in standby. The "
+                                   "database is unavailable: the e-stop's audit entry is "
+                                   "written when it is back"}, status_code=202)
 
 
 @router.post("/{session_id}/resume", response_model=SessionOut, responses=ACT)
@@ -313,6 +345,8 @@ def list_devices(_: EditorUser,
 WS_UNAUTHORIZED = 4401
 WS_NOT_FOUND = 4404
 WS_BAD_REQUEST = 4400
+#: RFC 6455's "try again later": the database that says who may subscribe is unavailable.
+WS_TRY_AGAIN = 1013
 
 
 def _ws_token(ws: WebSocket) -> str | None:
@@ -326,8 +360,10 @@ def _ws_token(ws: WebSocket) -> str | None:
 async def telemetry(ws: WebSocket, session_id: int) -> None:
     """JSON telemetry frames (DESIGN.md's fields) at ``rate`` Hz (default 50, at most 100).
     The token goes in ``Authorization: Bearer`` or the ``token`` query parameter. Closes
-    with 4401 (not authenticated), 4404 (no such session you may see), 4400 (bad rate), or
-    1000 when the session ends. A reader too slow for its rate skips old frames."""
+    with 4401 (not authenticated), 4404 (no such session you may see), 4400 (bad rate), 1013
+    (the database is unavailable: try again later), or 1000 when the session ends. A reader
+    too slow for its rate skips old frames; a connection open when the database goes away
+    keeps its frames."""
     try:
         rate = float(ws.query_params.get("rate", "50"))
     except ValueError:
@@ -347,7 +383,10 @@ async def telemetry(ws: WebSocket, session_id: int) -> None:
                 return WS_NOT_FOUND, None
             return 0, row
 
-    code, row = await run_in_threadpool(authorise)
+    try:
+        code, row = await run_in_threadpool(authorise)
+    except UNAVAILABLE:
+        code, row = WS_TRY_AGAIN, None
     if code:
         await ws.close(code)
         return

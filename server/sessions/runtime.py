@@ -508,6 +508,9 @@ class LiveSession:
             log.exception("session %s: change callback failed", self.id)
 
     def _make_snapshot(self) -> Snapshot:
+        stats = getattr(self.recorder, "stats", None)  # a RecordingWriter's WriterStats
+        if callable(stats):
+            stats = None
         status = self.status if self.status in ("stopped", "failed") else (
             "standby" if self._standby_reason else "running")
         return Snapshot(
@@ -519,9 +522,19 @@ class LiveSession:
             calibration=None if self._calibration is None else {
                 k: v for k, v in self._calibration.items() if k != "user_id"},
             t=self._t,
-            timing=self._timing(), recording_error=self.recording_error)
+            timing=self._timing(stats), recording_error=self._recording_error(stats))
 
-    def _timing(self) -> dict[str, Any]:
+    def _recording_error(self, stats: Any) -> str | None:
+        """The recording's error, until the writer has written everything it held back while
+        the database was away (then nothing is missing and the error is over)."""
+        if self.recording_error is not None and stats is not None and \
+                getattr(stats, "failing", True) is False and not stats.fatal and \
+                stats.chunks_dropped == 0 and stats.events_dropped == 0 and \
+                stats.pending_chunks == 0 and stats.pending_events == 0:
+            self.recording_error = None
+        return self.recording_error
+
+    def _timing(self, stats: Any) -> dict[str, Any]:
         t = self.timing
         # Rebuilt every chunk, so the late list is copied only when it has grown.
         if self._late_seen != (t.late, t.resyncs):
@@ -532,8 +545,7 @@ class LiveSession:
             "resyncs": t.resyncs, "max_late_ms": round(t.max_late_ms, 3),
             "loop_busy_s": round(t.busy_s, 6), "recent_late": self._late_list,
             "lateness_edges_ms": list(LATENESS_EDGES_MS), "lateness_hist": list(t.histogram)}
-        stats = getattr(self.recorder, "stats", None)
-        if stats is not None and not callable(stats):
+        if stats is not None:
             out["recording_cpu_s"] = round(stats.writer_cpu_s, 6)
             out["recording_dropped_samples"] = stats.samples_dropped
         return out

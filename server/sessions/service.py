@@ -6,18 +6,30 @@ HTTPException 409 with a sentence saying why."""
 
 from __future__ import annotations
 
+import logging
+import threading
+import time
+from collections.abc import Callable
+from datetime import datetime
 from typing import Any
 
 from fastapi import HTTPException, status
+from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from core_fuzzy.engine import compile_spec
 from server.audit.service import record
+from server.core.db import UNAVAILABLE, make_sessionmaker, utcnow
 from server.sessions.manager import SessionManager
 from server.sessions.models import FINAL_STATUSES, DeviceSession
 from server.sessions.runtime import LiveSession, SessionError
 from server.users.models import User
 from sim_device.settings import TuningProfile
+
+log = logging.getLogger(__name__)
+
+#: How long an audit entry of an action taken while the database was away is retried.
+AUDIT_RETRY_S = 600.0
 
 
 def live_session(mgr: SessionManager, row: DeviceSession) -> LiveSession:
@@ -40,18 +52,74 @@ def _audit(db: Session, row: DeviceSession, user: User, action: str, address: st
     db.commit()
 
 
+def audit_later(engine: Engine, at: datetime, write: Callable[[Session], Any]) -> None:
+    """Write an audit entry once the database answers again: ``write(db)`` records it (its
+    time is set to ``at``, when the action happened), retried with backoff on a thread of
+    its own for up to AUDIT_RETRY_S. For an action that had to happen while the database was
+    away (an e-stop); a server that stops meanwhile loses the entry (the session's own
+    event of it is in its recording)."""
+    sessions = make_sessionmaker(engine)
+
+    def run() -> None:
+        delay, give_up = 0.1, time.monotonic() + AUDIT_RETRY_S
+        while True:
+            try:
+                with sessions() as db:
+                    entry = write(db)
+                    entry.at = at
+                    db.commit()
+                return
+            except UNAVAILABLE as exc:
+                if time.monotonic() > give_up:
+                    log.error("audit entry of %s not written: the database stayed away (%s)",
+                              at.isoformat(), exc)
+                    return
+            except Exception:
+                log.exception("audit entry of %s not written", at.isoformat())
+                return
+            time.sleep(delay)
+            delay = min(2 * delay, 5.0)
+    threading.Thread(target=run, name="audit-later", daemon=True).start()
+
+
+def estop_audit(row_id: int, user_id: int, address: str, before: Any,
+                patient_id: int | None = None, email: str | None = None
+                ) -> Callable[[Session], Any]:
+    """The e-stop's audit entry as ``audit_later`` writes it (the patient and the user's email
+    read then, when the e-stop had to be taken without the database)."""
+    def write(db: Session) -> Any:
+        pid = patient_id if patient_id is not None else db.get(DeviceSession, row_id).patient_id
+        mail = email if email is not None else db.get(User, user_id).email
+        return record(db, action="session.estop", actor_id=user_id, actor_email=mail,
+                      patient_id=pid, target=f"session:{row_id}",
+                      old={"status": before.status, "mode": before.mode},
+                      new={"status": "standby", "mode": "standby"}, address=address,
+                      reason="taken while the database was unavailable; written later")
+    return write
+
+
 def estop(db: Session, mgr: SessionManager, row: DeviceSession, user: User,
-          address: str) -> None:
-    """Standby within one chunk; leaving it needs resume."""
+          address: str) -> bool:
+    """Standby within one chunk; leaving it needs resume. True once audited; False when the
+    database could not take the audit entry now (the e-stop stands; the entry follows when
+    it is back, see ``audit_later``)."""
     live = live_session(mgr, row)
     before = live.snapshot()
+    at = utcnow()
     try:
         live.estop(user.id)
     except SessionError as exc:
         raise _conflict(exc) from None
-    _audit(db, row, user, "session.estop", address,
-           old={"status": before.status, "mode": before.mode},
-           new={"status": "standby", "mode": "standby"})
+    try:
+        _audit(db, row, user, "session.estop", address,
+               old={"status": before.status, "mode": before.mode},
+               new={"status": "standby", "mode": "standby"})
+    except UNAVAILABLE:
+        db.rollback()
+        audit_later(db.get_bind(), at, estop_audit(row.id, user.id, address, before,
+                                                      row.patient_id, user.email))
+        return False
+    return True
 
 
 def resume(db: Session, mgr: SessionManager, row: DeviceSession, user: User,

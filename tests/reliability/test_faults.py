@@ -187,7 +187,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
 def fault_events(engine: Any, sid: int) -> list[tuple[float, str]]:
     with Session(engine) as db:
         return list(db.execute(select(SessionEvent.t, SessionEvent.data).where(
-            SessionEvent.session_id == sid, SessionEvent.kind == "fault")).tuples())
+            SessionEvent.session_id == sid, SessionEvent.kind == "fault")).all())
 
 
 def fault_audit(engine: Any, sid: int) -> list[Any]:
