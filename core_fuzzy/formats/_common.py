@@ -21,15 +21,51 @@ NUMBER_RE = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 
 #: The longest name the spec accepts (variables.Name).
 MAX_NAME = 64
+def _max_length(model: type[BaseModel], name: str) -> int:
+    limits = [m.max_length for m in model.model_fields[name].metadata
+              if isinstance(getattr(m, "max_length", None), int)]
+    assert limits, f"{model.__name__}.{name} has no max_length"
+    return limits[0]
+
+
+#: The most rules a spec holds (ControllerSpec.rules): a reader says so at the first rule
+#: past it, rather than the spec's validation afterwards, which knows no line.
+MAX_RULES = _max_length(ControllerSpec, "rules")
+#: How deep a rule's condition may nest (parentheses, NOT): far beyond any real rule, and far
+#: below where the recursive-descent readers would exhaust Python's stack.
+MAX_NESTING = 64
+#: The longest error message: the offending text is quoted in it, and a file can put a whole
+#: megabyte on one line.
+MAX_MESSAGE = 1000
 
 M = TypeVar("M", bound=BaseModel)
+
+
+def shorten(message: str) -> str:
+    """``message`` cut in the middle to MAX_MESSAGE characters: its start says what is wrong,
+    its end what was found."""
+    if len(message) <= MAX_MESSAGE:
+        return message
+    head = MAX_MESSAGE * 3 // 4
+    return f"{message[:head]} [... {len(message) - MAX_MESSAGE} characters ...] " \
+        f"{message[-(MAX_MESSAGE - head):]}"
 
 
 def fail(message: str, *, source: str, line: int | None, construct: str) -> FormatError:
     """A FormatError whose message starts with the construct it is about."""
     if construct and not message.startswith(construct):
         message = f"{construct}: {message}"
-    return FormatError(message, source=source, line=line, construct=construct)
+    return FormatError(shorten(message), source=source, line=line, construct=construct)
+
+
+def too_many_rules(*, source: str, line: int | None, construct: str) -> FormatError:
+    return fail(f"more than {MAX_RULES} rules: a controller holds at most {MAX_RULES}",
+                source=source, line=line, construct=construct)
+
+
+def too_deep(*, source: str, line: int | None, construct: str) -> FormatError:
+    return fail(f"the condition nests more than {MAX_NESTING} levels of parentheses and NOT; "
+                "write it flatter", source=source, line=line, construct=construct)
 
 
 def split_lines(text: str) -> list[str]:
@@ -97,7 +133,8 @@ def finish(*, source: str, line: int | None = None, **kwargs: Any) -> Controller
     spec = build(ControllerSpec, source=source, line=line, construct="controller", **kwargs)
     problems = [f.message for f in reference_findings(spec) if f.severity == "error"]
     if problems:
-        raise FormatError(" ".join(problems), source=source, line=line, construct="controller")
+        raise FormatError(shorten(" ".join(problems)), source=source, line=line,
+                          construct="controller")
     return spec
 
 

@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 
 from core_fuzzy.errors import FormatError
 from core_fuzzy.formats._common import (
+    MAX_NESTING,
+    MAX_RULES,
     Leaf,
     Neg,
     Node,
@@ -60,6 +62,8 @@ from core_fuzzy.formats._common import (
     multiply_concluded,
     num,
     split_lines,
+    too_deep,
+    too_many_rules,
 )
 from core_fuzzy.formats._common import check_name as _check_name
 from core_fuzzy.membership import (
@@ -213,6 +217,8 @@ class _Parser:
         self.source = source
         self.toks = _tokens(text, source)
         self.pos = 0
+        self.depth = 0  # of the condition being read (parentheses and NOT)
+        self.names: set[str] = set()  # of the variables declared so far
         self.inputs: list[_Var] = []
         self.outputs: list[_Var] = []
         self.fuzzify: dict[str, tuple[int, list[tuple[str, int, object]]]] = {}
@@ -220,6 +226,7 @@ class _Parser:
         self.defuzz_line: int | None = None
         self.defuzz_var = ""
         self.singletons: list[tuple[str, float, int]] = []
+        self.singleton_names: set[str] = set()
         self.method: tuple[str, int] | None = None
         self.default: tuple[float, int] | None = None
         self.out_range: tuple[tuple[float, float], int] | None = None
@@ -327,9 +334,10 @@ class _Parser:
                 raise self.error(f"variable {name.text!r} has type {typ.text}: only REAL is "
                                  "supported", typ.line, f"{block} {name.text}")
             self.end_statement(f"{block} {name.text}")
-            if any(v.name == name.text for v in self.inputs + self.outputs):
+            if name.text in self.names:
                 raise self.error(f"variable {name.text!r} is declared twice", name.line,
                                  f"{block} {name.text}")
+            self.names.add(name.text)
             var = _Var(name.text, name.line)
             if self.at("RANGE"):
                 var.range_line = self.tok.line
@@ -359,6 +367,7 @@ class _Parser:
             raise self.error(f"a second FUZZIFY block for {var.text!r} (first on line "
                              f"{self.fuzzify[var.text][0]})", head.line, construct)
         terms: list[tuple[str, int, object]] = []
+        seen: set[str] = set()
         self.fuzzify[var.text] = (head.line, terms)
         while not self.at("END_FUZZIFY"):
             t = self.tok
@@ -371,9 +380,10 @@ class _Parser:
                 self.next()
                 tname = self.ident(f"{construct} TERM", "term name")
                 tc = f"{construct} TERM {tname.text}"
-                if any(n == tname.text for n, _, _ in terms):
+                if tname.text in seen:
                     raise self.error(f"input {var.text!r} has two terms named {tname.text!r}",
                                      tname.line, tc)
+                seen.add(tname.text)
                 self.punct(":=", tc)
                 mf = self.membership(tc, tname.line)
                 self.end_statement(tc)
@@ -453,9 +463,10 @@ class _Parser:
                 self.next()
                 tname = self.ident(f"{construct} TERM", "term name")
                 tc = f"{construct} TERM {tname.text}"
-                if any(n == tname.text for n, _, _ in self.singletons):
+                if tname.text in self.singleton_names:
                     raise self.error(f"output {var.text!r} has two terms named {tname.text!r}",
                                      tname.line, tc)
+                self.singleton_names.add(tname.text)
                 self.punct(":=", tc)
                 if self.tok.kind != "num":
                     raise self.error(
@@ -538,6 +549,8 @@ class _Parser:
             elif self.at("ACCU"):
                 block.accu = self.accu(f"{construct} ACCU")
             elif self.at("RULE"):
+                if sum(len(b.rules) for b in self.blocks) >= MAX_RULES:
+                    raise too_many_rules(source=self.source, line=t.line, construct="RULE")
                 block.rules.append(self.rule(len(self.blocks) - 1))
             else:
                 raise self.error(f"unexpected {t.text!r} in {construct}: expected AND, OR, ACT, "
@@ -587,14 +600,20 @@ class _Parser:
         return result
 
     def subcondition(self, construct: str) -> Tree:
-        if self.at("NOT"):
-            self.next()
-            return Neg(self.subcondition(construct))
-        if self.tok.kind == "punct" and self.tok.text == "(":
-            self.next()
-            inner = self.condition(construct)
-            self.punct(")", construct)
-            return inner
+        if self.at("NOT") or (self.tok.kind == "punct" and self.tok.text == "("):
+            self.depth += 1
+            try:
+                if self.depth > MAX_NESTING:
+                    raise too_deep(source=self.source, line=self.tok.line, construct=construct)
+                if self.at("NOT"):
+                    self.next()
+                    return Neg(self.subcondition(construct))
+                self.next()
+                inner = self.condition(construct)
+                self.punct(")", construct)
+                return inner
+            finally:
+                self.depth -= 1
         var = self.ident(construct, "input name")
         self.word("IS", construct)
         negated = False

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 from core_fuzzy.errors import FormatError
 from core_fuzzy.formats._common import (
+    MAX_RULES,
     build,
     check_writable,
     default_name,
@@ -42,6 +43,7 @@ from core_fuzzy.formats._common import (
     num,
     parse_number,
     split_lines,
+    too_many_rules,
 )
 from core_fuzzy.formats._common import check_name as _check_name
 from core_fuzzy.membership import (
@@ -277,9 +279,9 @@ class _Reader:
                              osec.line, "[Output1] Name")
         rsec = self.section(secs, "Rules", last_line)
         rules = self.rules(rsec, n_rules, inputs, output)
-        return finish(source=self.source, name=name, inputs=inputs, output=output,
-                      rules=rules, and_method=and_m, or_method=or_m, defuzzifier=defuzz,
-                      no_fire=NoFirePolicy(mode="midrange"))
+        return finish(source=self.source, line=sysec.line, name=name, inputs=inputs,
+                      output=output, rules=rules, and_method=and_m, or_method=or_m,
+                      defuzzifier=defuzz, no_fire=NoFirePolicy(mode="midrange"))
 
     def section(self, secs: dict[str, _Section], name: str, last_line: int) -> _Section:
         if name not in secs:
@@ -420,6 +422,8 @@ class _Reader:
         rules: list[Rule] = []
         for k, e in enumerate(sec.entries, start=1):
             construct = f"[Rules] rule {k}"
+            if k > MAX_RULES:
+                raise too_many_rules(source=self.source, line=e.line, construct=construct)
             if k > n_rules:
                 raise self.error(f"more rule lines than NumRules={n_rules}", e.line, construct)
             rules.append(self.rule(e, construct, inputs, output))

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 
 from core_fuzzy.errors import FormatError
 from core_fuzzy.formats._common import (
+    MAX_NESTING,
+    MAX_RULES,
     NUMBER_RE,
     Leaf,
     Node,
@@ -52,6 +54,8 @@ from core_fuzzy.formats._common import (
     multiply_concluded,
     num,
     split_lines,
+    too_deep,
+    too_many_rules,
 )
 from core_fuzzy.formats._common import check_name as _check_name
 from core_fuzzy.membership import (
@@ -135,6 +139,14 @@ class _Reader:
     def __init__(self, text: str, source: str) -> None:
         self.source = source
         self.text = text
+        self._term_names: dict[int, set[str]] = {}
+
+    def term_names(self, variable: InputVariable | OutputVariable) -> set[str]:
+        """The names of ``variable``'s terms, made once (rules look them up clause by clause)."""
+        names = self._term_names.get(id(variable))
+        if names is None:
+            names = self._term_names[id(variable)] = {t.name for t in variable.terms}
+        return names
 
     def error(self, message: str, line: int | None, construct: str) -> FormatError:
         return fail(message, source=self.source, line=line, construct=construct)
@@ -236,7 +248,8 @@ class _Reader:
                     "weighted average (and fuzzylite 6-7); use aggregation: none or "
                     "UnboundedSum", agg_line, "OutputVariable aggregation")
         self.check_output_lock(ob, output, default, wsum)
-        return finish(source=self.source, name=name, description=description,
+        return finish(source=self.source, line=engines[0].line if engines else 1, name=name,
+                      description=description,
                       inputs=inputs, output=output, rules=rules, and_method=and_m,
                       or_method=or_m, defuzzifier="weighted_sum" if wsum else
                       "weighted_average", no_fire=NoFirePolicy(mode="constant", value=default))
@@ -459,6 +472,8 @@ class _Reader:
         if not items:
             raise self.error("the rule block has no rules", b.line, c)
         for k, it in enumerate(items, start=1):
+            if k > MAX_RULES:
+                raise too_many_rules(source=self.source, line=it.line, construct=f"rule {k}")
             rule, conn = self.rule(it, k, inputs, output)
             if conn is not None:
                 used[conn] = True
@@ -537,7 +552,7 @@ class _Reader:
         if cons[0] != output.name:
             raise self.error(f"the rule concludes {cons[0]!r}, but the output is "
                              f"{output.name!r}", it.line, c)
-        if cons[2] not in {t.name for t in output.terms}:
+        if cons[2] not in self.term_names(output):
             raise self.error(f"output {output.name!r} has no term {cons[2]!r}", it.line, c)
         rule = build(Rule, source=self.source, line=it.line, construct=c,
                      when=clauses_of(leaves), connective=conn or "and", then=cons[2],
@@ -557,6 +572,7 @@ class _RuleParser:
         self.c = construct
         self.variables = variables
         self.output = output
+        self.depth = 0  # parentheses open around the unit being read
 
     def error(self, message: str, construct: str | None = None) -> FormatError:
         return self.r.error(message, self.line, construct or self.c)
@@ -587,9 +603,13 @@ class _RuleParser:
     def unit(self) -> Tree:
         if self.peek() == "(":
             self.take("(")
+            self.depth += 1
+            if self.depth > MAX_NESTING:
+                raise too_deep(source=self.r.source, line=self.line, construct=self.c)
             inner = self.expression()
             if self.take("')'") != ")":
                 raise self.error("unbalanced parentheses")
+            self.depth -= 1
             return inner
         var = self.take("an input name")
         if var not in self.variables:
@@ -612,7 +632,7 @@ class _RuleParser:
                                  f"{self.c} {t}")
             if t in ("and", "or", "(", ")", "is"):
                 raise self.error(f"expected a term of {var!r}, got {t!r}")
-            if t not in {term.name for term in self.variables[var].terms}:
+            if t not in self.r.term_names(self.variables[var]):
                 raise self.error(f"input {var!r} has no term {t!r}")
             return Leaf(var, t, negated)
 
