@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import signal
 import subprocess
@@ -46,10 +47,12 @@ class Image:
         self.timings: dict[str, float] = {}
 
     def shell_env(self, extra: dict[str, str] | None = None) -> dict[str, str]:
-        # The machine's pip settings (proxies, indexes) but nothing of this test run's venv.
+        # The machine's pip settings (its configuration files under HOME, proxies, local
+        # mirrors: like pip's cache, they only change where the same wheels come from) but
+        # nothing of this test run's venv.
         env = {k: v for k, v in os.environ.items()
                if not k.startswith("EXOTUNE_") and k not in {"VIRTUAL_ENV", "PYTHONPATH"}}
-        env.update(PATH=self.base_path, HOME=str(self.scratch / "home"))
+        env.update(PATH=self.base_path)
         env.update(extra or {})
         return env
 
@@ -60,23 +63,27 @@ class Image:
             dk.copy_into(context, sources, target)
 
     def _run(self, step: str, command: str, cwd: Path, env: dict[str, str],
-             timeout: float) -> None:
+             timeout: float) -> str:
         start = time.monotonic()
         r = subprocess.run(["sh", "-c", self.paths(command)], cwd=cwd, env=env,
                            capture_output=True, text=True, timeout=timeout)
         self.timings[step] = time.monotonic() - start
         assert r.returncode == 0, f"{step}: {command}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        return r.stdout
 
     def build(self) -> None:
         """The builder stage (COPY the source, RUN the wheel build), then the runtime
         stage's COPY and RUN steps, in the Dockerfile's order."""
         context = dk.build_context()
-        (self.scratch / "home").mkdir()
         workdir = Path(self.paths(self.builder.all("WORKDIR")[-1]))
         self._copy(self.builder, workdir, context)
         (build,) = self.builder.all("RUN")
-        self._run("build wheels", dk.run_command(build), workdir,
-                  self.shell_env(self.builder.env()), BUILD_S)
+        out = self._run("build wheels", dk.run_command(build), workdir,
+                        self.shell_env(self.builder.env()), BUILD_S)
+        # Only exotune itself is built from source: the slim builder has no compiler, so a
+        # dependency without a wheel for it would fail there (and build here, with gcc).
+        built = re.findall(r"Building wheels? for collected packages: (.*)", out)
+        assert built == ["exotune"], built
         runtime_env = self.shell_env(self.image_env())
         for ins in self.runtime.instructions:
             if ins.keyword == "COPY":
