@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction,  # type: ignore[type-arg]
     p.add_argument("--port", type=int, default=None, help="port (default EXOTUNE_PORT or 8000)")
     p.set_defaults(handler=cmd_serve, extend_app=extend_app)
 
-    db = sub.add_parser("db", help="database migrations")
+    db = sub.add_parser("db", help="the database: migrations, wait, backup, restore")
     dbs = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND")
     dbs.add_parser("upgrade", help="migrate the database to the latest revision").set_defaults(
         handler=cmd_db_upgrade)
