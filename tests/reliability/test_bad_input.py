@@ -36,8 +36,8 @@ API = srvkit.API
 FORMATS = ("fis", "fcl", "fll")
 #: How long reading one file may take, however large (the API's limit is 10^6 characters).
 PARSE_S = 5.0
-#: Generated profile specs per database backend.
-SPEC_EXAMPLES = 250
+#: Generated profile specs per database backend (PostgreSQL's round trips cost more).
+SPEC_EXAMPLES = {"sqlite": 250, "postgresql": 150}
 
 
 @pytest.fixture(autouse=True)
@@ -205,7 +205,8 @@ def test_the_file_reader_refuses_undecodable_and_binary_files(fmt, tmp_path) -> 
 class Api:
     """An app on a seeded database and an in-process client that sees server errors as 500s."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, backend: str) -> None:
+        self.backend = backend
         self.app = create_app(srvkit.make_settings(url, create_demo=False,
                                                    session_rt_priority=0), migrate=True)
         self.world = srvkit.seed(self.app.state.sessions, self.app.state.settings)
@@ -223,7 +224,7 @@ class Api:
 
 @pytest.fixture(scope="module")
 def sqlite_api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
-    api = Api(f"sqlite:///{tmp_path_factory.mktemp('bad-input') / 'api.db'}")
+    api = Api(f"sqlite:///{tmp_path_factory.mktemp('bad-input') / 'api.db'}", "sqlite")
     with api.client:
         yield api
     api.close()
@@ -235,7 +236,7 @@ def api(request: pytest.FixtureRequest, sqlite_api: Api) -> Iterator[Api]:
         yield sqlite_api
         return
     with seckit.pg_schema("badinput") as url:
-        pg = Api(seckit.migrated(url))
+        pg = Api(seckit.migrated(url), "postgresql")
         with pg.client:
             yield pg
         pg.close()
@@ -451,7 +452,8 @@ def test_generated_profile_specs_get_201_or_a_422_that_writes_nothing(api,
     outcomes: dict[int, int] = {}
     w = api.world
 
-    @settings(max_examples=SPEC_EXAMPLES, deadline=None, database=None, derandomize=True,
+    @settings(max_examples=SPEC_EXAMPLES[api.backend], deadline=None, database=None,
+              derandomize=True,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
     @given(spec=profile_specs())
     def save(spec: Any) -> None:

@@ -6,6 +6,7 @@ test_tokens.py; the inventory test below fails for any route or websocket nobody
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import pytest
@@ -152,6 +153,20 @@ def test_api_route_refuses_what_it_must(stack, client, admin_cookie, bad, key,
             assert ghost.text.replace(str(seckit.GHOST), real) == r.text, "tells them apart"
     assert srvkit.snapshot(stack.engine) == before
     record_property("tries", tries)
+
+
+@pytest.mark.parametrize("key", perm.GUARDED, ids=perm.ids)
+def test_api_route_checks_the_token_before_anything_else(stack, client, key) -> None:
+    """Without a token each API route answers 401 even when its path ids, query and body are
+    all invalid (an id of 0 or of 30 digits, a negative limit, a body that is not JSON): a
+    caller who is not logged in learns nothing of what the route would accept."""
+    method, template = key
+    for bad_id in ("0", "9" * 30):
+        url = re.sub(r"\{[^}]+\}", bad_id, template)
+        r = client.request(method, url, params={"limit": "-5", "timeout": "x"},
+                           content=b"{not json", headers={"Content-Type": "application/json"})
+        assert r.status_code == 401, (url, r.status_code, r.text[:200])
+        assert r.headers.get("WWW-Authenticate") == "Bearer"
 
 
 def test_the_resources_the_matrix_names_exist(stack, client) -> None:

@@ -208,32 +208,57 @@ def _use_it(c: httpx.Client, run: Run) -> None:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
-    data = tmp_path_factory.mktemp("serve")
-    out = Run(port=seckit.srvkit.free_port())
-    proc = _serve(data, out.port)
-    stdout, stderr = Output(proc.stdout), Output(proc.stderr)
-    try:
-        found = stdout.wait_for(r"one-time password \(shown only now\): (\S+)", 60)
-        out.admin_password = found.group(1)
-        with seckit.http(f"http://127.0.0.1:{out.port}") as c:
-            _wait("the server", lambda: _ready(c), timeout=60)
-            out.sockets = seckit.listening(proc.pid)
-            _use_it(c, out)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # uvicorn's graceful shut-down
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
-        stdout.thread.join(timeout=10)
-        stderr.thread.join(timeout=10)
+    out = Run()
+    for attempt in range(2):  # a free port can be taken by another process before ours binds
+        data = tmp_path_factory.mktemp("serve")  # a first run each time
+        out.port = seckit.srvkit.free_port()
+        proc = _serve(data, out.port)
+        stdout, stderr = Output(proc.stdout), Output(proc.stderr)
+        try:
+            found = stdout.wait_for(r"one-time password \(shown only now\): (\S+)", 60)
+            out.admin_password = found.group(1)
+            with seckit.http(f"http://127.0.0.1:{out.port}") as c:
+                try:
+                    _wait("the server", lambda p=proc: _ready(c) or p.poll() is not None,
+                          timeout=90)
+                except AssertionError as exc:
+                    raise AssertionError(f"{exc}; /readyz: {_readyz(c)}; its stderr:\n"
+                                         f"{stderr.text[-3000:]}") from None
+                if proc.poll() is not None:
+                    if "address already in use" in stderr.text and attempt == 0:
+                        continue
+                    raise AssertionError(f"exotune serve exited {proc.returncode}:\n"
+                                         f"{stderr.text[-3000:]}")
+                out.sockets = seckit.listening(proc.pid)
+                _use_it(c, out)
+            break
+        finally:
+            _stop(proc, stdout, stderr)
     out.stdout, out.stderr = stdout.text, stderr.text
     out.signing_key = (data / "exotune" / "secret_key").read_text().strip()
     with sqlite3.connect(data / "exotune" / "exotune.db") as db:
         out.audit_rows = db.execute("SELECT * FROM audit_log ORDER BY id").fetchall()
     return out
+
+
+def _stop(proc: subprocess.Popen, *outputs: Output) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # uvicorn's graceful shut-down
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    for output in outputs:
+        output.thread.join(timeout=10)
+
+
+def _readyz(c: httpx.Client) -> str:
+    try:
+        r = c.get("/readyz")
+    except httpx.TransportError as exc:
+        return repr(exc)
+    return f"{r.status_code} {r.text[:200]}"
 
 
 def _ready(c: httpx.Client) -> bool:
@@ -319,3 +344,29 @@ def test_the_server_listens_on_loopback_only(run) -> None:
     assert run.port in ports and len(ports) >= 2, run.sockets  # the API and viser
     assert all(family == "tcp" and addr == "127.0.0.1" for family, addr, _ in run.sockets), \
         run.sockets
+
+
+def test_an_admin_password_from_the_environment_is_never_printed(monkeypatch, capsys,
+                                                                 tmp_path) -> None:
+    """A first run with EXOTUNE_ADMIN_PASSWORD set creates that admin and prints their email
+    but neither the password nor a one-time one (the server itself is not started here)."""
+    import argparse
+
+    import uvicorn
+
+    from server import commands
+
+    password = "From-the-env-pass-6620"
+    monkeypatch.setenv("EXOTUNE_ADMIN_EMAIL", "boss@ward.example")
+    monkeypatch.setenv("EXOTUNE_ADMIN_PASSWORD", password)
+    served: list[object] = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: served.append(app))
+    assert commands.cmd_serve(argparse.Namespace(host=None, port=None, extend_app=None)) == 0
+    out = capsys.readouterr()
+    assert served and "created admin account boss@ward.example" in out.out
+    assert password not in out.out + out.err and "one-time password" not in out.out
+    db = Path(os.environ["XDG_DATA_HOME"]) / "exotune" / "exotune.db"
+    with sqlite3.connect(db) as conn:
+        rows = repr(conn.execute("SELECT * FROM audit_log").fetchall())
+    assert "boss@ward.example" in rows and password not in rows
+    served[0].state.engine.dispose()
