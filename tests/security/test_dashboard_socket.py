@@ -3,6 +3,7 @@ what, and where viser listens."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import jwt
@@ -137,13 +138,14 @@ def test_deactivating_a_user_ends_their_dashboard_at_once(stack, client) -> None
     acc = srvkit.add_user(stack.app.state.sessions, stack.settings, email, "clinician",
                           team_id=w.team_a)
     cookie = seckit.dashboard_login(client, email)
-    import threading
-
     result: dict[str, seckit.WsOutcome] = {}
     reader = threading.Thread(target=lambda: result.setdefault("ws", _through_proxy(
         stack, cookie, timeout=15)))
     reader.start()
-    time.sleep(1.5)  # the websocket is open and the dashboard built
+    built = time.monotonic() + 20
+    while not any(ws.ctx.viewer.user_id == acc.id for ws in stack.app.state.dashboard.workspaces()):
+        assert time.monotonic() < built, "the dashboard was not built"
+        time.sleep(0.05)
     r = client.patch(f"{API}/users/{acc.id}", headers=w.admin.headers,
                      json={"is_active": False})
     assert r.status_code == 200, r.text

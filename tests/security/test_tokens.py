@@ -47,10 +47,10 @@ def test_a_login_issues_a_token_with_an_id_and_times_only(stack, client) -> None
 
 
 def test_a_token_stops_working_at_its_expiry_even_once_verified(stack, client) -> None:
-    """A token valid for two more seconds works on every kind of route (and is cached as
+    """A token valid for three more seconds works on every kind of route (and is cached as
     verified), then gets 401 on each of them once its expiry has passed."""
     w = stack.world
-    exp = int(time.time()) + 2
+    exp = int(time.time()) + 3
     token = seckit.signed({"sub": str(w.view_a.id), "iat": exp - 60, "exp": exp,
                            "typ": "access"})
     for url in _reads(stack):
