@@ -80,8 +80,9 @@ def _versions(engine: Any) -> tuple[dict[int, list[ProfileVersion]], list[AuditE
 def check_versions(engine: Any, savers: list[Saver]) -> tuple[int, int]:
     """No partial version: each complete and valid with its audit entry, numbers contiguous
     per patient, no audit entry of a version that does not exist; every save a client saw
-    succeed is there, and a version no client saw succeed is one whose save a kill cut off.
-    (How many versions there are, how many cut-off saves landed.)"""
+    succeed is there, and a version no client saw succeed is one whose save a kill cut off;
+    each session has its start audited. (How many versions there are, how many cut-off saves
+    landed.)"""
     versions, audit = _versions(engine)
     created = {}
     for e in audit:
@@ -101,6 +102,10 @@ def check_versions(engine: Any, savers: list[Saver]) -> tuple[int, int]:
             assert entry is not None, f"version {v.version} of patient {patient} unaudited"
             assert json.loads(entry.new)["version"] == v.version
     assert not created, f"audit entries of versions that do not exist: {sorted(created)}"
+    starts = {e.target for e in audit if e.action == "session.start"}
+    with Session(engine) as db:
+        sessions = {f"session:{i}" for i in db.scalars(select(DeviceSession.id))}
+    assert starts == sessions, (starts ^ sessions)  # each session with its start, no other
     landed = 0
     for s in savers:
         have = {v.version for v in versions.get(s.patient_id, [])}

@@ -300,17 +300,16 @@ def test_the_database_goes_away_and_comes_back(outage_rig: OutageRig,
     record_property("held", f"{rig.outage.what} {away:.1f} s: API {codes}, back "
                             f"{back:.2f} s after; loops ran >= {min(shares):.0%} of their "
                             f"chunks, {frames_away / away:.0f} frames/s; up to {held} "
-                            f"seconds per session held and written; no gap")
-    record_property("detail", "; ".join(sorted(details)))
+                            f"seconds per session held and written; no gap; 503 said "
+                            f"{' / '.join(sorted(details))!r}")
 
 
+@pytest.mark.parametrize("backend", ["postgresql"], indirect=True)  # over the network only
 def test_a_lost_answer_to_a_commit_neither_loses_nor_doubles_a_second(
-        backend: str, outage_rig: OutageRig, record_property: Any) -> None:
+        outage_rig: OutageRig, record_property: Any) -> None:
     """PostgreSQL commits a recording chunk and the connection breaks before its answer
     arrives: the recorder's retry finds it stored and goes on, with no second lost or
     written twice."""
-    if backend != "postgresql":
-        pytest.skip("a lost answer to a COMMIT needs a database over the network")
     rig = outage_rig
     assert isinstance(rig.outage, Cutoff)
     rig.outage.proxy.lose_next_commit_answer()
@@ -339,11 +338,9 @@ def test_a_lost_answer_to_a_commit_neither_loses_nor_doubles_a_second(
 
 
 def test_a_database_host_that_does_not_answer_is_a_prompt_503(
-        backend: str, request: pytest.FixtureRequest, record_property: Any) -> None:
+        request: pytest.FixtureRequest, record_property: Any) -> None:
     """PostgreSQL's host stops answering (new connections hang): an API request gets a 503
     within the connect timeout instead of hanging, and the API recovers once it answers."""
-    if backend != "postgresql":
-        pytest.skip("a host that does not answer is a networked database's failure")
     url, proxy = request.getfixturevalue("via_proxy")(request.getfixturevalue("pg_schema")())
     app = create_app(srvkit.make_settings(url), migrate=True)
     world = srvkit.seed(app.state.sessions, app.state.settings)
@@ -371,12 +368,10 @@ def test_a_database_host_that_does_not_answer_is_a_prompt_503(
 
 
 def test_connections_dropped_around_requests_are_clean_503s(
-        backend: str, request: pytest.FixtureRequest, record_property: Any) -> None:
+        request: pytest.FixtureRequest, record_property: Any) -> None:
     """PostgreSQL's connections are reset again and again just after requests were answered:
     every request gets its 200 or a 503 with a problem body, and no client connection is
     broken by a session closing on a dead connection."""
-    if backend != "postgresql":
-        pytest.skip("connections reset under the server are a networked database's failure")
     url, proxy = request.getfixturevalue("via_proxy")(request.getfixturevalue("pg_schema")())
     app = create_app(srvkit.make_settings(url), migrate=True)
     world = srvkit.seed(app.state.sessions, app.state.settings)
