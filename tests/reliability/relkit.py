@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -64,6 +65,18 @@ def wait_until(predicate: Callable[[], Any], timeout: float, what: str,
         time.sleep(step)
 
 
+#: A child started through this dies with the test process even when that is killed (a
+#: suite stopped by a timeout must not leave servers behind); util-linux's setpriv sets the
+#: parent-death signal and execs the command (same pid).
+_SETPRIV = shutil.which("setpriv")
+
+
+def child_argv(*args: str) -> list[str]:
+    """This interpreter running ``args``, killed if the process that started it dies."""
+    argv = [sys.executable, *args]
+    return [_SETPRIV, "--pdeathsig", "KILL", *argv] if _SETPRIV else argv
+
+
 def clean_env(**extra: str) -> dict[str, str]:
     """The environment of a child server: none of the caller's EXOTUNE_* settings, LSL
     discovery on this machine only, unbuffered output."""
@@ -101,8 +114,8 @@ class Serve:
         t0 = time.monotonic()
         with open(self.log, "ab") as out:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "server.cli", "serve", "--host", LOOPBACK, "--port",
-                 str(self.port)], cwd=ROOT, env=self.env, stdout=out,
+                child_argv("-m", "server.cli", "serve", "--host", LOOPBACK, "--port",
+                           str(self.port)), cwd=ROOT, env=self.env, stdout=out,
                 stderr=subprocess.STDOUT)
         deadline = t0 + timeout
         with httpx.Client(base_url=self.base, timeout=2.0) as http:
@@ -161,7 +174,7 @@ class Child:
     never blocks it; ``wait_for`` a line of it."""
 
     def __init__(self, args: list[str], env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen(child_argv(*args), cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True,
                                      env=clean_env(**(env or {})))
         self.output: list[str] = []
