@@ -300,7 +300,9 @@ def test_no_password_reaches_the_logs_the_audit_log_or_an_export(run, record_pro
     record_property("tries", len(PASSWORDS) * len(places))
 
 
-def test_no_key_token_or_cookie_reaches_the_logs_the_audit_log_or_an_export(run) -> None:
+def test_no_key_token_or_cookie_reaches_the_logs_the_audit_log_or_an_export(run,
+                                                                           record_property
+                                                                           ) -> None:
     """The signing key, every bearer token (also one sent in a query string), their signatures
     and the dashboard's login cookie appear in none of stdout, stderr, the audit log or any
     export."""
@@ -310,10 +312,12 @@ def test_no_key_token_or_cookie_reaches_the_logs_the_audit_log_or_an_export(run)
         secrets[f"{who} token"] = token
         secrets[f"{who} token signature"] = token.rsplit(".", 1)[1]
     assert "WebSocket" in run.stderr + run.stdout  # the access log did see the websocket
+    places = _places(run)
     for name, secret in secrets.items():
         assert len(secret) >= 16, name
-        for place, data in _places(run).items():
+        for place, data in places.items():
             assert secret.encode() not in data, (name, place)
+    record_property("tries", len(secrets) * len(places))
 
 
 def test_exports_carry_the_patient_code_and_no_personal_field(run, record_property) -> None:
