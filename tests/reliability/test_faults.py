@@ -225,11 +225,11 @@ def test_a_broken_sensor_or_lost_device_is_a_standby_the_server_rides_out(
     assert name in live["faults"] and live["mode"] == "standby", live
     assert live["frame"]["status"] == "fault" and live["frame"]["mode"] == "standby"
     # logged: the session's event (device time) and the audit log
-    wait_until(lambda: fault_events(rig.engine, sid), 3.0, "the fault event stored")
-    (ev_t, ev_data), = fault_events(rig.engine, sid)
-    assert name in ev_data, ev_data
-    wait_until(lambda: fault_audit(rig.engine, sid), 3.0, "the fault audited")
-    assert name in fault_audit(rig.engine, sid)[0].new
+    # (a channel pinned to its rail is flat too: that may come as a second event)
+    ev_t, _ = wait_until(lambda: next((e for e in fault_events(rig.engine, sid)
+                                       if name in e[1]), None), 3.0, "the fault event stored")
+    wait_until(lambda: any(name in e.new for e in fault_audit(rig.engine, sid)), 3.0,
+               "the fault audited")
     if within is not None:  # timed in device time: exact whatever the load
         assert dev.fault_t is not None
         assert within - 0.002 <= ev_t - dev.fault_t <= within + 0.011, ev_t - dev.fault_t
