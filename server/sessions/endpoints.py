@@ -22,6 +22,7 @@ from server.core.deps import (
     EditorUser,
     SessionDep,
     TokenFirstRoute,
+    authenticates,
     client_address,
     oauth2,
     user_for,
@@ -164,6 +165,13 @@ def stop_session(session_id: IdPath, user: EditorUser, db: SessionDep,
     return _out(row, mgr)
 
 
+@authenticates
+async def bearer_token(token: Annotated[str | None, Depends(oauth2)]) -> str | None:
+    """The request's bearer token, for a route that looks its user up itself; marked so that
+    TokenFirstRoute still refuses a missing or bad token (401) before anything else."""
+    return token
+
+
 ESTOP_WITHOUT_DATABASE = {202: {"model": Problem, "description": (
     "the database is unavailable, and the e-stop was applied all the same: the device is in "
     "standby; its audit entry is written once the database is back")}}
@@ -172,7 +180,7 @@ ESTOP_WITHOUT_DATABASE = {202: {"model": Problem, "description": (
 @router.post("/{session_id}/estop", response_model=SessionOut,
              responses={**ACT, **ESTOP_WITHOUT_DATABASE})
 def estop_session(session_id: IdPath, db: SessionDep, request: Request,
-                  token: Annotated[str | None, Depends(oauth2)]) -> Any:
+                  token: Annotated[str | None, Depends(bearer_token)]) -> Any:
     """Emergency stop: the device is in standby within one chunk (10 ms) when this answers.
     Any user who can see the session may press it, viewers included; leaving standby
     needs an explicit resume by a clinician.
