@@ -15,6 +15,18 @@ IdPath = Annotated[int, Path(ge=1, le=2_147_483_647)]
 MAX_ID = 2_147_483_647
 
 
+def path_id(value: object) -> int | None:
+    """A raw path parameter as the id FastAPI will validate it to (``IdPath``), when it
+    plainly is one: for dependencies that read before the path is validated."""
+    if isinstance(value, int):
+        number = value
+    elif isinstance(value, str) and value.isascii() and value.isdigit():
+        number = int(value)
+    else:
+        return None
+    return number if 1 <= number <= MAX_ID else None
+
+
 def _integral(value: Any) -> Any:
     return int(value) if isinstance(value, float) and value.is_integer() else value
 

@@ -10,8 +10,13 @@ from server.audit.service import record
 from server.core.schemas import unknown_reference
 from server.patients.models import Patient
 from server.patients.schemas import PatientCreate, PatientUpdate
-from server.users.models import CareTeam, User
+from server.users.models import CareTeam, CareTeamMember, User
 from server.users.service import team_ids
+
+#: Whether the user of the outer query is in the care team of its patient (a correlated
+#: EXISTS, for reads that check visibility in the same SELECT as what they read).
+IN_CARE_TEAM = select(CareTeamMember.user_id).where(
+    CareTeamMember.user_id == User.id, CareTeamMember.team_id == Patient.team_id).exists()
 
 
 def visible(db: Session, user: User) -> Select[tuple[Patient]]:

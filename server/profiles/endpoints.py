@@ -31,12 +31,12 @@ from server.core.schemas import (
     BODY_ERRORS,
     ERRORS,
     INVALID,
-    MAX_ID,
     IdPath,
     Invalid,
     Problem,
     as_json,
     naming,
+    path_id,
 )
 from server.patients.schemas import PatientOut
 from server.patients.service import get_visible
@@ -85,17 +85,6 @@ def list_versions(patient_id: IdPath, user: CurrentUser, db: SessionDep) -> list
 # body (422), and the database work comes after both. ``response_model`` still documents them.
 
 
-def _path_id(value: object) -> int | None:
-    """A raw path parameter as the id FastAPI will validate it to, when it plainly is one."""
-    if isinstance(value, int):
-        number = value
-    elif isinstance(value, str) and value.isascii() and value.isdigit():
-        number = int(value)
-    else:
-        return None
-    return number if 1 <= number <= MAX_ID else None
-
-
 def _read(engine: Engine, user_id: int, patient_id: int, version: int) -> service.VersionRead:
     with read_connection(engine) as conn:
         return service.read_version(conn, user_id, patient_id, version)
@@ -112,8 +101,8 @@ async def _read_for_request(
     user_id = user_id_for(request.app.state.settings, token)
     checker.warm()  # so that the checks' child process is up by the first save
     engine = request.app.state.engine
-    patient_id = _path_id(request.path_params.get("patient_id")) or 0
-    version = _path_id(request.path_params.get("version")) or 0
+    patient_id = path_id(request.path_params.get("patient_id")) or 0
+    version = path_id(request.path_params.get("version")) or 0
     found = await in_thread("read", lambda: _read(engine, user_id, patient_id, version))
     if not found.user_active:
         raise UNAUTHORIZED
@@ -146,7 +135,7 @@ async def _read_for_save(
     user_id = user_id_for(request.app.state.settings, token)
     checker.warm()
     engine = request.app.state.engine
-    patient_id = _path_id(request.path_params.get("patient_id")) or 0
+    patient_id = path_id(request.path_params.get("patient_id")) or 0
     found = await in_thread("read", lambda: _read_save(engine, user_id, patient_id))
     if not found.user_active:
         raise UNAUTHORIZED

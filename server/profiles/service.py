@@ -22,10 +22,11 @@ from server.audit.service import record, record_now
 from server.core.db import UTCDateTime, utcnow
 from server.core.schemas import unknown_reference
 from server.patients.models import Patient
+from server.patients.service import IN_CARE_TEAM
 from server.profiles.checker import checker
 from server.profiles.models import ProfileVersion
 from server.profiles.schemas import Change, CheckFailed, FindingOut, ProfileOut, ProfileSummary
-from server.users.models import CareTeamMember, User
+from server.users.models import User
 from sim_device.settings import TuningProfile
 
 
@@ -135,9 +136,7 @@ def _no_patient(patient_id: int) -> HTTPException:
 
 # --- reading one version: the user, the care-team check and the row in one query -----------
 
-#: Whether the user (outer query) is in the care team of the patient (outer query).
-_MEMBER = select(CareTeamMember.user_id).where(
-    CareTeamMember.user_id == User.id, CareTeamMember.team_id == Patient.team_id).exists()
+_MEMBER = IN_CARE_TEAM
 _READ = (
     select(User.role, User.is_active, Patient.id.label("patient_id"), Patient.active_version,
            _MEMBER.label("member"), ProfileVersion.version, ProfileVersion.base_version,

@@ -7,23 +7,28 @@ import asyncio
 import contextlib
 import json
 import time
+from dataclasses import dataclass
+from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response, StreamingResponse
-from sqlalchemy import select
+from sqlalchemy import Integer, bindparam, select
+from sqlalchemy.engine import Engine, Row
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from server.audit.service import record
-from server.core.db import UNAVAILABLE, utcnow
+from server.core.db import UNAVAILABLE, read_connection, utcnow
 from server.core.deps import (
+    UNAUTHORIZED,
     CurrentUser,
     EditorUser,
     SessionDep,
     TokenFirstRoute,
     authenticates,
     client_address,
+    in_thread,
     oauth2,
     user_for,
     user_id_for,
@@ -37,9 +42,10 @@ from server.core.schemas import (
     Problem,
     as_json,
     naming,
+    path_id,
 )
 from server.patients.models import Patient
-from server.patients.service import get_visible, visible
+from server.patients.service import IN_CARE_TEAM, get_visible, visible
 from server.recordings.export import export_edf, export_filename, iter_csv
 from server.recordings.reader import Recording, RecordingCorrupt, read_recording
 from server.sessions import service
@@ -75,7 +81,7 @@ def manager_of(request: Request | WebSocket) -> SessionManager:
     return request.app.state.session_manager
 
 
-def _out(row: DeviceSession, mgr: SessionManager) -> SessionOut:
+def _out(row: DeviceSession | _SessionRow, mgr: SessionManager) -> SessionOut:
     live = mgr.get(row.id)
     live_out = None
     state = row.status
@@ -148,11 +154,75 @@ def list_sessions(
     return [_out(r, mgr) for r in rows]
 
 
+#: What ``GET /sessions/{id}`` reads in one SELECT: the user, the session and whether the user
+#: may see its patient (the clients of a running session poll this route).
+_READ_ONE = (
+    select(User.is_active, User.role, IN_CARE_TEAM.label("member"),
+           *(c.label(f"s_{c.name}") for c in DeviceSession.__table__.columns))
+    .select_from(User)
+    .outerjoin(DeviceSession, DeviceSession.id == bindparam("session_id", type_=Integer))
+    .outerjoin(Patient, Patient.id == DeviceSession.patient_id)
+    .where(User.id == bindparam("user_id", type_=Integer)))
+
+
+@dataclass(frozen=True, slots=True)
+class _SessionRow:
+    """A session's columns as ``_out`` reads them (from ``_READ_ONE``'s row)."""
+
+    id: int
+    patient_id: int
+    profile_version: int
+    started_by: int | None
+    device_kind: str
+    device: str
+    tuner: bool
+    status: str
+    channels: str
+    rate_hz: float
+    started_at: datetime
+    ended_at: datetime | None
+    end_reason: str
+
+
+def _read_one(engine: Engine, user_id: int, session_id: int) -> Row[Any] | None:
+    with read_connection(engine) as conn:
+        return conn.execute(_READ_ONE, {"user_id": user_id, "session_id": session_id}).first()
+
+
+@authenticates
+async def _session_read(request: Request,
+                        token: Annotated[str | None, Depends(oauth2)]) -> tuple[int, int, Any]:
+    """The user (401 if the token names no active user) and, in the same query, the session
+    in the path, read before FastAPI validates the path (401 before 422) on the read
+    threads: one hand-off and one SELECT instead of four ORM queries on the thread pool."""
+    user_id = user_id_for(request.app.state.settings, token)
+    engine = request.app.state.engine
+    session_id = path_id(request.path_params.get("session_id")) or 0
+    row = await in_thread("read", lambda: _read_one(engine, user_id, session_id))
+    if row is None or not row.is_active:
+        raise UNAUTHORIZED
+    return user_id, session_id, row
+
+
 @router.get("/{session_id}", response_model=SessionOut, responses=READ)
-def read_session(session_id: IdPath, user: CurrentUser, db: SessionDep,
-                 request: Request) -> SessionOut:
+async def read_session(session_id: IdPath,
+                       found: Annotated[tuple[int, int, Any], Depends(_session_read)],
+                       request: Request) -> Response:
     """The session, with its live state and latest telemetry frame while it runs."""
-    return _out(session_for(db, user, session_id), manager_of(request))
+    user_id, read_id, row = found
+    if read_id != session_id:  # the dependency could not read the path: read again
+        engine = request.app.state.engine
+        row = await in_thread("read", lambda: _read_one(engine, user_id, session_id))
+        if row is None or not row.is_active:
+            raise UNAUTHORIZED
+    if row.s_id is None or (row.role != "admin" and not row.member):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session {session_id}")
+    session = _SessionRow(**{f.removeprefix("s_"): getattr(row, f)
+                             for f in row._fields if f.startswith("s_")})
+    # One serialisation (pydantic's, in Rust) instead of FastAPI validating the returned
+    # model again and encoding it: response_model still documents the route.
+    return Response(_out(session, manager_of(request)).model_dump_json(),
+                    media_type="application/json")
 
 
 @router.post("/{session_id}/stop", response_model=SessionOut, responses=ACT)
