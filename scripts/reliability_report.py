@@ -161,7 +161,7 @@ def read_junit(path: Path) -> tuple[list[Row], dict[str, float]]:
                 message = ((bad.get("message") if bad is not None else "") or "").strip()
                 first = message.splitlines()[0][:160] if message else outcome
                 row.failures.append(f"{param.rstrip(']')}: {first}" if param else first)
-            elif outcome == "skipped":
+            elif outcome in ("skipped", "xfailed"):
                 skipped = case.find("skipped")
                 row.skips.append(((skipped.get("message") if skipped is not None else "")
                                   or "").strip())
@@ -178,8 +178,9 @@ def _outcome(case: ET.Element) -> str:
         return "failed"
     if case.find("error") is not None:
         return "error"
-    if case.find("skipped") is not None:
-        return "skipped"
+    skipped = case.find("skipped")
+    if skipped is not None:
+        return "xfailed" if skipped.get("type") == "pytest.xfail" else "skipped"
     return "passed"
 
 
@@ -213,7 +214,10 @@ def _held(row: Row) -> str:
     ran = o["passed"] + o["failed"] + o["error"]
     if ran == 0:
         reasons = sorted({s for s in row.skips if s})
-        return "skipped" + (f": {'; '.join(reasons)}" if reasons else "")
+        what = "**expected failure** (xfail)" if o["xfailed"] else "skipped"
+        held = sorted({text for _, text in row.held})
+        return what + (f": {'; '.join(reasons)}" if reasons else "") + \
+            (f"; {'; '.join(held)}" if held else "")
     bad = o["failed"] + o["error"]
     parts = ["**passed**" if not bad else
              f"**FAILED** {bad} of {ran}: {'; '.join(row.failures[:3])}"]
@@ -275,7 +279,8 @@ class Machine:
 
 def render(rows: list[Row], totals: dict[str, float], machine: Machine, commit: str,
            wall_s: float, command: str) -> str:
-    n = {k: int(totals.get(k, 0)) for k in ("passed", "failed", "error", "skipped")}
+    n = {k: int(totals.get(k, 0))
+         for k in ("passed", "failed", "error", "skipped", "xfailed")}
     present = Counter(row.area for row in rows for _ in range(row.cases))
     suites = ", ".join(f"{label} ({present[label]} test cases)" if present[label] else
                        f"{label} (not run: no tests)" for label in SUITES.values())
@@ -297,7 +302,7 @@ def render(rows: list[Row], totals: dict[str, float], machine: Machine, commit: 
         f"- **Commit**: {commit}",
         f"- **Suites**: {suites}",
         f"- **Total**: {wall_s:.0f} s wall; {n['passed']} passed, {n['failed']} failed, "
-        f"{n['error']} errors, {n['skipped']} skipped",
+        f"{n['error']} errors, {n['skipped']} skipped, {n['xfailed']} expected failures",
         "",
         "| area | what was tried (and what must hold) | how often | what held | time |",
         "|---|---|---|---|---|",
