@@ -30,12 +30,37 @@ run_pytest() {
     fi
     return "$code"
 }
-# The browser tests run in a process of their own: after the server suite's hundreds of
-# apps, sessions and real-time loops in one process, their Playwright waits timed out, while
-# alone they pass.
+# A suite run in the background (``run_pytest ... >log 2>&1 &``): its output is shown when
+# it is waited for, and its failure fails the run.
+wait_bg() {
+    local pid="$1" log="$2" what="$3" code=0
+    wait "$pid" || code=$?
+    echo "--- $what ---"
+    cat "$log"
+    return "$code"
+}
 if [ "$#" -eq 0 ] || [ "$*" = "-q" ]; then
-    run_pytest "$@" --ignore=tests/ui
-    run_pytest "$@" tests/ui
+    logs="$(mktemp -d)"
+    # Three processes, overlapped where they do not disturb each other's timing, so the whole
+    # suite stays well under 15 minutes on 2 cores:
+    # - the deployment tests (a clean venv's install: mostly waiting on pip) run beside the
+    #   start of the main suite, whose real-time and load tests (tests/reliability) come
+    #   last, after they have finished;
+    # - the browser tests run in a process of their own (after the server suite's hundreds of
+    #   apps, sessions and real-time loops in one process, their Playwright waits timed out,
+    #   while alone they pass), beside the schemathesis run, which waits on nothing.
+    run_pytest "$@" tests/deploy >"$logs/deploy.log" 2>&1 &
+    deploy=$!
+    main_code=0
+    run_pytest "$@" tests/security tests/server tests/test_*.py || main_code=$?
+    wait_bg "$deploy" "$logs/deploy.log" "tests/deploy" || main_code=$?
+    run_pytest "$@" tests/reliability || main_code=$?
+    run_pytest "$@" tests/server_schemathesis >"$logs/schemathesis.log" 2>&1 &
+    fuzz=$!
+    run_pytest "$@" tests/ui || main_code=$?
+    wait_bg "$fuzz" "$logs/schemathesis.log" "tests/server_schemathesis" || main_code=$?
+    rm -rf "$logs"
+    exit "$main_code"
 else
     run_pytest "$@"
 fi
