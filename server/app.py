@@ -168,7 +168,8 @@ def create_app(settings: Settings | None = None, *, migrate: bool | None = None)
         upgrade(engine)
     sessions = make_sessionmaker(engine)
     manager = SessionManager(sessions, max_sessions=settings.max_sessions,
-                             rt_priority=settings.session_rt_priority)
+                             rt_priority=settings.session_rt_priority,
+                             loop_process=settings.device_process)
 
     experiments = ExperimentRunner(settings.url)
 

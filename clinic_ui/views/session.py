@@ -29,9 +29,10 @@ from server.patients.schemas import PatientOut
 from server.profiles.models import ProfileVersion
 from server.sessions import service
 from server.sessions.fanout import Subscription
+from server.sessions.host import RemoteSession
 from server.sessions.manager import SessionManager, session_for
 from server.sessions.models import LIVE_STATUSES, DeviceSession
-from server.sessions.runtime import LiveSession, Snapshot
+from server.sessions.runtime import Snapshot
 from server.sessions.schemas import MarkerIn, SettingsPatch
 from server.users.models import User
 from sim_device.settings import TuningProfile
@@ -65,7 +66,7 @@ class _Attached:
     """The live session this tab shows."""
 
     id: int
-    live: LiveSession
+    live: RemoteSession
     patient_id: int
     profile_version: int
     description: str

@@ -39,6 +39,8 @@ class Settings(BaseSettings):
     max_sessions: int = Field(default=16, ge=1, le=256)
     #: SCHED_RR priority of the device loops where the process may set it (0: never)
     session_rt_priority: int = Field(default=10, ge=0, le=99)
+    #: run the device loops in a process of their own (false: on threads of the server)
+    device_process: bool = True
     #: experiment jobs waiting or running at once
     max_experiments: int = Field(default=8, ge=1, le=1000)
 

@@ -20,74 +20,71 @@ from fastapi import HTTPException, status
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from core_fuzzy.engine import compile_spec
-from core_fuzzy.tuner import GainTuner
 from server.audit.service import record
 from server.core.db import utcnow
 from server.core.schemas import unknown_reference
-from server.devices.base import Device
+from server.devices.factory import DeviceFactory, default_device_factory
 from server.patients.models import Patient
 from server.patients.service import get_visible
 from server.profiles.models import ProfileVersion
 from server.recordings.writer import RecordingWriter
-from server.sessions.fanout import TelemetryHub
+from server.sessions.host import DeviceHost, HostGone, RemoteSession, shared_host
 from server.sessions.models import FINAL_STATUSES, LIVE_STATUSES, DeviceSession
-from server.sessions.priority import SHARED_PRIORITY, SharedLockPriority
-from server.sessions.runtime import LiveSession, SessionError
+from server.sessions.runtime import SessionError
 from server.sessions.schemas import LslDeviceIn, SessionStart, SimDeviceIn
 from server.sessions.watchdog import WatchdogLimits
+from server.sessions.worker import HostConfig, Opened, RunConfig
 from server.users.models import User
 from sim_device.settings import TuningProfile
 
 log = logging.getLogger(__name__)
 
+#: Telemetry and commands cross from the device host on a reader thread that waits for the
+#: interpreter lock; by default a busy request handler keeps it up to 5 ms.
 SWITCH_INTERVAL_S = 0.001
 
-#: Builds the device a start request names (replaceable in tests, e.g. to inject faults).
-DeviceFactory = Callable[[SimDeviceIn | LslDeviceIn, TuningProfile], Device]
-
-
-def default_device_factory(spec: SimDeviceIn | LslDeviceIn, profile: TuningProfile) -> Device:
-    if isinstance(spec, SimDeviceIn):
-        from server.devices.sim import SimDevice
-        return SimDevice(spec.task, spec.scenario, spec.virtual_patient_seed, profile.device,
-                         noise_seed=spec.virtual_patient_seed)
-    from server.devices.lsl import LslDevice
-    return LslDevice(spec.serial)
-
-
-def sensor_ranges(device: Device) -> dict[str, tuple[float, float]]:
-    """Full-scale ranges the watchdog calls saturation, as the device declares them."""
-    ranges = getattr(device, "sensor_ranges", None)
-    return dict(ranges) if ranges else {}
-
-
 class SessionManager:
-    """Every live session of this process, by id."""
+    """Every live session of this process, by id.
+
+    The device loops run on a device host (``server.sessions.worker``): by default one
+    process of its own, started with the first session, so the loops share no interpreter
+    lock or garbage collector with the web server. A ``device_factory`` other than the
+    default (tests inject faults that way) exists only in this process: its sessions run on
+    a host on a thread here, through the same protocol."""
 
     def __init__(self, sessions: sessionmaker[Session],
                  device_factory: DeviceFactory = default_device_factory,
                  watchdog: WatchdogLimits | None = None, max_sessions: int = 16,
-                 rt_priority: int = 0) -> None:
+                 rt_priority: int = 0, loop_process: bool = True) -> None:
         self.max_sessions = max_sessions
         self.rt_priority = rt_priority
-        # A device loop waking for its deadline waits for the interpreter lock; by default a
-        # busy thread keeps it up to 5 ms, the whole lateness budget of a chunk.
+        self.loop_process = loop_process
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
-        # The threads the loops wait for when they need the interpreter lock run above
-        # other processes while sessions do (see server.sessions.priority); that needs the
-        # loops themselves a step higher.
-        self.shared_priority = SharedLockPriority(
-            SHARED_PRIORITY if rt_priority > SHARED_PRIORITY else 0)
         self._db = sessions
         self.device_factory = device_factory
         self.watchdog = watchdog
-        self._live: dict[int, LiveSession] = {}
+        self._live: dict[int, RemoteSession] = {}
+        self._hosts: dict[int, tuple[DeviceFactory, DeviceHost]] = {}
         self._lock = threading.Lock()
+        self._host_lock = threading.Lock()
         # One thread writes what the device loops report (status changes, faults), so no
         # loop ever waits for the database.
         self._persist = ThreadPoolExecutor(max_workers=1, thread_name_prefix="session-db")
+
+    def host(self) -> DeviceHost:
+        """The device host for the present device factory, started if need be."""
+        factory = self.device_factory
+        config = HostConfig(rt_priority=self.rt_priority, watchdog=self.watchdog)
+        if factory is default_device_factory and self.loop_process:
+            return shared_host(config)
+        with self._host_lock:
+            got = self._hosts.get(id(factory))
+            if got is not None and got[0] is factory and got[1].alive:
+                return got[1]
+            host = DeviceHost(config, factory)
+            self._hosts[id(factory)] = (factory, host)
+            return host
 
     # --- start-up and shut-down --------------------------------------------------------------
 
@@ -113,27 +110,37 @@ class SessionManager:
         return n
 
     def shutdown(self, timeout: float = 5.0) -> None:
-        """Stop every live session and wait until their ends are written."""
+        """Stop every live session and wait until their ends are written; end the hosts on
+        threads of this process (the shared host process idles until this process ends)."""
         for live in self.all():
             live.stop("server shut down", timeout)
         for live in self.all():
             self._persist_end(live.id, live)
         self._persist.submit(lambda: None).result(timeout)
+        with self._host_lock:
+            hosts, self._hosts = [h for _f, h in self._hosts.values()], {}
+        for host in hosts:
+            host.close()
 
     def settle(self, timeout: float = 10.0) -> bool:
         """Wait until what the live sessions recorded so far (rows and events) and every
         status change queued before this call are in the database; True if all are."""
-        ok = all(live.recorder.flush(timeout) for live in self.all())
+        lives = self.all()
+        ok = True
+        for host in {id(live.host): live.host for live in lives}.values():
+            ok = host.sync(timeout) and ok  # rows on their way from the loops first
+        for live in lives:
+            ok = live.recorder.flush(timeout) and ok
         self._persist.submit(lambda: None).result(timeout)
         return ok
 
     # --- queries -----------------------------------------------------------------------------
 
-    def get(self, session_id: int) -> LiveSession | None:
+    def get(self, session_id: int) -> RemoteSession | None:
         with self._lock:
             return self._live.get(session_id)
 
-    def all(self) -> list[LiveSession]:
+    def all(self) -> list[RemoteSession]:
         with self._lock:
             return list(self._live.values())
 
@@ -157,68 +164,75 @@ class SessionManager:
                                     f"patient {patient.id} has no profile version {version}",
                                     version)
         profile = TuningProfile.model_validate_json(row.spec)
+        host = self.host()
         try:
-            device = self.device_factory(req.device, profile)
+            opened = host.open(req.device, profile)
+        except HostGone as exc:
+            raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                                f"the device host is not running ({exc}): try again",
+                                headers={"Retry-After": "1"}) from None
         except (LookupError, ValueError, TimeoutError) as exc:
             if isinstance(req.device, LslDeviceIn):
                 raise unknown_reference(("body", "device", "serial"), str(exc),
                                         req.device.serial) from None
             raise unknown_reference(("body", "device"), str(exc), None) from None
         try:
-            tuner = GainTuner(compile_spec(profile.controllers.f_Ed),
-                              compile_spec(profile.controllers.f_Eo), profile.tuner,
-                              gain_bicep=profile.device.gain_bicep,
-                              gain_tricep=profile.device.gain_tricep)
-            needs = {"i_h", "effort_b", "effort_t"}
-            if not needs <= set(device.channels):
-                tuner = None  # a device that reports no efforts cannot be tuned
-            if req.tuner and tuner is None:
-                raise unknown_reference(("body", "tuner"), "this device does not report "
-                                        "i_h, effort_b and effort_t: the tuner cannot run",
-                                        True)
-            thresholds = _thresholds(req.device, profile)
-            session_row = DeviceSession(
-                patient_id=patient.id, profile_version=version, started_by=user.id,
-                device_kind=req.device.kind, device=req.device.model_dump_json(),
-                tuner=req.tuner, status="running", channels=json.dumps(list(device.channels)),
-                rate_hz=float(device.rate_hz), end_reason="")
-            db.add(session_row)
-            db.flush()
-            record(db, action="session.start", actor_id=user.id, actor_email=user.email,
-                   patient_id=patient.id, target=f"session:{session_row.id}",
-                   new={"device": req.device.model_dump(mode="json"), "profile_version":
-                        version, "tuner": req.tuner}, address=address)
-            db.commit()
+            session_row = self._insert(db, user, req, patient, version, opened, address)
         except BaseException:
-            device.close()
+            host.discard(opened.token)
             raise
         sid, pid = session_row.id, patient.id
-        live = LiveSession(
-            session_row.id, device, recorder=RecordingWriter(
-                self._db, session_row.id, device.channels, device.rate_hz,
-                on_error=lambda err: self._recording_failed(sid, pid, err)),
-            hub=TelemetryHub(), tuner=tuner, tuner_enabled=req.tuner,
-            tuner_period_s=profile.tuner.period_s, thresholds=thresholds,
-            gains=(profile.device.gain_bicep, profile.device.gain_tricep),
-            ranges=sensor_ranges(device), watchdog=self.watchdog,
-            on_change=self._changed_callback(session_row.id, patient.id),
-            rt_priority=self.rt_priority)
-        # A full collection of the imported world (numpy, numba, SQLAlchemy: ~300k objects)
-        # holds the interpreter lock for 50-100 ms, ten device chunks. Objects alive now
-        # stay alive; out of the collector's sight, a later full collection is short. A
-        # young collection first (milliseconds), so recent cyclic garbage is not frozen.
+        recorder = RecordingWriter(self._db, sid, opened.channels, opened.rate_hz,
+                                   on_error=lambda err: self._recording_failed(sid, pid, err))
+        recorder.event("start", 0.0, {"profile_version": version,
+                                      "device": req.device.model_dump(mode="json"),
+                                      "tuner": req.tuner, "settings":
+                                      profile.device.model_dump(mode="json")}, user.id)
+        cfg = RunConfig(tuner_enabled=req.tuner, tuner_period_s=profile.tuner.period_s,
+                        thresholds=_thresholds(req.device, profile),
+                        gains=(profile.device.gain_bicep, profile.device.gain_tricep))
+        try:
+            live = host.run(opened.token, sid, cfg, recorder, self._changed_callback(sid, pid))
+        except BaseException as exc:
+            recorder.close()
+            self._fail_start(sid, f"the device host did not start the session: {exc}")
+            raise
+        # A full collection of the imported world holds the interpreter lock for 50-100 ms;
+        # objects alive now stay alive, and out of the collector's sight a later full
+        # collection is short (telemetry and requests pause less).
         gc.collect(1)
         gc.freeze()
-        self.shared_priority.exclude(live.thread)
         with self._lock:
-            self._live[session_row.id] = live
-        self.shared_priority.hold()  # released when _persist_end forgets the session
-        live.recorder.event("start", 0.0, {"profile_version": version,
-                                           "device": req.device.model_dump(mode="json"),
-                                           "tuner": req.tuner, "settings":
-                                           profile.device.model_dump(mode="json")}, user.id)
-        live.start()
+            self._live[sid] = live
         return session_row
+
+    def _insert(self, db: Session, user: User, req: SessionStart, patient: Patient,
+                version: int, opened: Opened, address: str) -> DeviceSession:
+        if req.tuner and not opened.tunable:
+            raise unknown_reference(("body", "tuner"), "this device does not report "
+                                    "i_h, effort_b and effort_t: the tuner cannot run", True)
+        session_row = DeviceSession(
+            patient_id=patient.id, profile_version=version, started_by=user.id,
+            device_kind=req.device.kind, device=req.device.model_dump_json(),
+            tuner=req.tuner, status="running", channels=json.dumps(list(opened.channels)),
+            rate_hz=opened.rate_hz, end_reason="")
+        db.add(session_row)
+        db.flush()
+        record(db, action="session.start", actor_id=user.id, actor_email=user.email,
+               patient_id=patient.id, target=f"session:{session_row.id}",
+               new={"device": req.device.model_dump(mode="json"), "profile_version":
+                    version, "tuner": req.tuner}, address=address)
+        db.commit()
+        return session_row
+
+    def _fail_start(self, session_id: int, reason: str) -> None:
+        try:
+            with self._db() as db:
+                db.execute(update(DeviceSession).where(DeviceSession.id == session_id)
+                           .values(status="failed", ended_at=utcnow(), end_reason=reason))
+                db.commit()
+        except Exception:
+            log.exception("session %s: %s (not recorded)", session_id, reason)
 
     # --- end ---------------------------------------------------------------------------------
 
@@ -296,7 +310,7 @@ class SessionManager:
         except Exception:
             log.exception("session %s: could not record %s", session_id, kind)
 
-    def _persist_end(self, session_id: int, live: LiveSession) -> None:
+    def _persist_end(self, session_id: int, live: RemoteSession) -> None:
         live.wait_stopped(10.0)
         final = live.status if live.status in FINAL_STATUSES else "stopped"
         with self._db() as db:
@@ -305,9 +319,7 @@ class SessionManager:
                 .values(status=final, ended_at=utcnow(), end_reason=live.end_reason))
             db.commit()
         with self._lock:
-            ended = self._live.pop(session_id, None)
-        if ended is not None:
-            self.shared_priority.release()
+            self._live.pop(session_id, None)
 
 
 def _patient_for_body(db: Session, user: User, patient_id: int) -> Patient:

@@ -1,8 +1,12 @@
 """Real-time priority for the threads that share the device loops' interpreter lock.
 
+The loops run on a device host (server.sessions.worker): in a process of their own, the
+threads that share their lock are the host's request and sender threads; on a thread of the
+server (a test's device factory), they are all the server's threads.
+
 A device loop under SCHED_RR wakes on time even when other processes keep both cores busy,
 but it must then take the interpreter lock. When a normal-priority thread of this process
-holds it (the event loop sending telemetry, a request, a recording writer committing) and
+holds it (the host sending telemetry; on a server thread, a request or a writer) and
 the kernel has just preempted that thread for another process, the lock stays held until
 the thread is scheduled again: tens of milliseconds on a busy machine, and every loop late
 at once (priority inversion; measured in docs/benchmarks.md, "device sessions"). Python

@@ -129,6 +129,28 @@ class _Command:
 
 ChangeCallback = Callable[[str, dict[str, Any]], None]
 
+#: The commands a session takes from outside, by name (``LiveSession.op``).
+OPS = frozenset({"estop", "resume", "update", "use_controllers", "marker", "calibrate"})
+
+
+def recording_error(error: str | None, stats: Any) -> str | None:
+    """The recording's error, until the writer has written everything it held back while
+    the database was away (then nothing is missing and the error is over)."""
+    if error is not None and stats is not None and \
+            getattr(stats, "failing", True) is False and not stats.fatal and \
+            stats.chunks_dropped == 0 and stats.events_dropped == 0 and \
+            stats.pending_chunks == 0 and stats.pending_events == 0:
+        return None
+    return error
+
+
+def recording_timing(stats: Any) -> dict[str, Any]:
+    """The recording's cost and losses as a session's timing reports them."""
+    if stats is None:
+        return {}
+    return {"recording_cpu_s": round(stats.writer_cpu_s, 6),
+            "recording_dropped_samples": stats.samples_dropped}
+
 
 class LiveSession:
     """The device loop of one session and everything it drives."""
@@ -224,13 +246,48 @@ class LiveSession:
         self._commands.put(cmd)
         return cmd.future
 
+    def op(self, name: str, **kwargs: Any) -> Future[Any]:
+        """Queue the command ``name`` (one of ``OPS``) for the next chunk without waiting."""
+        if name not in OPS:
+            raise SessionError(f"no session command {name!r}")
+        if self._stopped.is_set() or self._stopping.is_set():
+            fut: Future[Any] = Future()
+            fut.set_exception(SessionError(f"session {self.id} has ended"))
+            return fut
+        return self.submit(getattr(self, f"_op_{name}")(**kwargs))
+
     def estop(self, user_id: int | None) -> None:
+        self.call(self._op_estop(user_id))
+
+    def resume(self, user_id: int | None) -> str:
+        return self.call(self._op_resume(user_id))
+
+    def update(self, changes: dict[str, Any], user_id: int | None) -> dict[str, Any]:
+        """Apply validated setting changes; returns {name: [old, new]} of what changed."""
+        return self.call(self._op_update(changes, user_id))
+
+    def use_controllers(self, f_ed: Any, f_eo: Any, settings: Any,
+                        user_id: int | None) -> None:
+        """Tune with other controllers and tuner settings from the next period on (the
+        gains carry over)."""
+        self.call(self._op_use_controllers(f_ed, f_eo, settings, user_id))
+
+    def marker(self, label: str, note: str, user_id: int | None) -> float:
+        return self.call(self._op_marker(label, note, user_id))
+
+    def calibrate(self, user_id: int | None) -> None:
+        """Start a calibration on the loop (progress in snapshots and frames)."""
+        self.call(self._op_calibrate(user_id))
+
+    # --- what each command does on the loop thread ---------------------------------------------
+
+    def _op_estop(self, user_id: int | None) -> Callable[[], None]:
         def apply() -> None:
             self._enter_standby("estop")
             self._event("estop", {}, user_id)
-        self.call(apply)
+        return apply
 
-    def resume(self, user_id: int | None) -> str:
+    def _op_resume(self, user_id: int | None) -> Callable[[], str]:
         def apply() -> str:
             if self._standby_reason is None:
                 raise SessionError("the session is not in standby")
@@ -243,10 +300,10 @@ class LiveSession:
             self._set_device_mode(self._run_mode)
             self._event("resume", {"mode": self._run_mode, "was": old}, user_id)
             return self._run_mode
-        return self.call(apply)
+        return apply
 
-    def update(self, changes: dict[str, Any], user_id: int | None) -> dict[str, Any]:
-        """Apply validated setting changes; returns {name: [old, new]} of what changed."""
+    def _op_update(self, changes: dict[str, Any],
+                   user_id: int | None) -> Callable[[], dict[str, Any]]:
         def apply() -> dict[str, Any]:
             diff: dict[str, Any] = {}
             if "mode" in changes:
@@ -294,12 +351,10 @@ class LiveSession:
             if diff:
                 self._event("settings", diff, user_id)
             return diff
-        return self.call(apply)
+        return apply
 
-    def use_controllers(self, f_ed: Any, f_eo: Any, settings: Any,
-                        user_id: int | None) -> None:
-        """Tune with other controllers and tuner settings from the next period on (the
-        gains carry over)."""
+    def _op_use_controllers(self, f_ed: Any, f_eo: Any, settings: Any,
+                            user_id: int | None) -> Callable[[], None]:
         def apply() -> None:
             self._tuner = GainTuner(f_ed, f_eo, settings, gain_bicep=self._gains[0],
                                     gain_tricep=self._gains[1])
@@ -307,22 +362,21 @@ class LiveSession:
             self._since_tune = 0
             self._event("controllers", {"period_s": settings.period_s,
                                         "enabled": self._tuner_enabled}, user_id)
-        self.call(apply)
+        return apply
 
-    def marker(self, label: str, note: str, user_id: int | None) -> float:
+    def _op_marker(self, label: str, note: str, user_id: int | None) -> Callable[[], float]:
         def apply() -> float:
             self._event("marker", {"label": label, "note": note}, user_id)
             return self._t
-        return self.call(apply)
+        return apply
 
-    def calibrate(self, user_id: int | None) -> None:
-        """Start a calibration on the loop (progress in snapshots and frames)."""
+    def _op_calibrate(self, user_id: int | None) -> Callable[[], None]:
         def apply() -> None:
             if self._calibration is not None and self._calibration.get("running"):
                 raise SessionError("a calibration is already running")
             self._calibration = {"running": True, "phase": "rest", "fraction": 0.0,
                                  "user_id": user_id}
-        self.call(apply)
+        return apply
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -525,13 +579,7 @@ class LiveSession:
             timing=self._timing(stats), recording_error=self._recording_error(stats))
 
     def _recording_error(self, stats: Any) -> str | None:
-        """The recording's error, until the writer has written everything it held back while
-        the database was away (then nothing is missing and the error is over)."""
-        if self.recording_error is not None and stats is not None and \
-                getattr(stats, "failing", True) is False and not stats.fatal and \
-                stats.chunks_dropped == 0 and stats.events_dropped == 0 and \
-                stats.pending_chunks == 0 and stats.pending_events == 0:
-            self.recording_error = None
+        self.recording_error = recording_error(self.recording_error, stats)
         return self.recording_error
 
     def _timing(self, stats: Any) -> dict[str, Any]:
@@ -541,13 +589,12 @@ class LiveSession:
             self._late_seen = (t.late, t.resyncs)
             self._late_list = [[round(m, 6), round(ms, 3)] for m, ms in t.recent_late]
         out: dict[str, Any] = {
-            "realtime": self.realtime, "chunks": t.chunks, "late": t.late,
+            "realtime": self.realtime, "loop_tid": self._thread.native_id,
+            "chunks": t.chunks, "late": t.late,
             "resyncs": t.resyncs, "max_late_ms": round(t.max_late_ms, 3),
             "loop_busy_s": round(t.busy_s, 6), "recent_late": self._late_list,
-            "lateness_edges_ms": list(LATENESS_EDGES_MS), "lateness_hist": list(t.histogram)}
-        if stats is not None:
-            out["recording_cpu_s"] = round(stats.writer_cpu_s, 6)
-            out["recording_dropped_samples"] = stats.samples_dropped
+            "lateness_edges_ms": list(LATENESS_EDGES_MS), "lateness_hist": list(t.histogram),
+            **recording_timing(stats)}
         return out
 
     def _finish(self) -> None:

@@ -17,12 +17,12 @@ from fastapi import HTTPException, status
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from core_fuzzy.engine import compile_spec
 from server.audit.service import record
 from server.core.db import UNAVAILABLE, make_sessionmaker, utcnow
+from server.sessions.host import RemoteSession
 from server.sessions.manager import SessionManager
 from server.sessions.models import FINAL_STATUSES, DeviceSession
-from server.sessions.runtime import LiveSession, SessionError
+from server.sessions.runtime import SessionError
 from server.users.models import User
 from sim_device.settings import TuningProfile
 
@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 AUDIT_RETRY_S = 600.0
 
 
-def live_session(mgr: SessionManager, row: DeviceSession) -> LiveSession:
+def live_session(mgr: SessionManager, row: DeviceSession) -> RemoteSession:
     live = mgr.get(row.id)
     if live is None or not live.alive or row.status in FINAL_STATUSES:
         raise HTTPException(status.HTTP_409_CONFLICT,
@@ -182,10 +182,8 @@ def try_profile(db: Session, mgr: SessionManager, row: DeviceSession, user: User
     ("try on device"); nothing is saved as a version. The caller has validated and checked
     the profile (profiles.service.findings) as it would before a save."""
     live = live_session(mgr, row)
-    f_ed = compile_spec(profile.controllers.f_Ed)
-    f_eo = compile_spec(profile.controllers.f_Eo)
     try:
-        live.use_controllers(f_ed, f_eo, profile.tuner, user.id)
+        live.use_controllers(profile, user.id)
     except SessionError as exc:
         raise _conflict(exc) from None
     _audit(db, row, user, "session.try_profile", address,

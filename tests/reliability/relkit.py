@@ -139,10 +139,14 @@ class Serve:
         return self.proc.pid
 
     def kill9(self) -> None:
-        """SIGKILL: no shutdown handler, no flush, nothing but what is already on disk."""
+        """SIGKILL: no shutdown handler, no flush, nothing but what is already on disk.
+        The server's children (its device host) must then end by themselves."""
         if self.proc is not None and self.proc.poll() is None:
+            kids = children(self.proc.pid)
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(20)
+            wait_until(lambda: not any(map(running, kids)), 15.0,
+                       f"the children {kids} of the killed server ended by themselves")
 
     def stop(self) -> None:
         if self.proc is None or self.proc.poll() is not None:
@@ -211,6 +215,27 @@ class Child:
 
 
 # --- the app in this process, served on loopback ---------------------------------------------
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` now."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(OSError):
+                stat = Path(f"/proc/{entry}/stat").read_text()
+                if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(entry))
+    return out
+
+
+def running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (an orphan nobody reaped has ended all the same)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 class InProcessServer:

@@ -118,7 +118,8 @@ class OutageRig:
     def chunks_ran(self) -> dict[int, tuple[int, int]]:
         """(chunks, resyncs) of each loop, read in this process (the API needs the
         database)."""
-        return {s: (self.live(s).timing.chunks, self.live(s).timing.resyncs) for s in self.sids}
+        return {s: (self.live(s).snapshot().timing["chunks"],
+                    self.live(s).snapshot().timing["resyncs"]) for s in self.sids}
 
     def save(self, base_version: int) -> httpx.Response:
         return self.http.post(f"{API}/patients/{self.world.patient_a}/profiles",
@@ -230,7 +231,7 @@ def test_the_database_goes_away_and_comes_back(outage_rig: OutageRig,
     r = rig.http.post(f"{S}/{stopped}/estop", headers=bearer(rig.world.view_a.token))
     assert r.status_code == 202 and "e-stop applied" in relkit.problem(r), r.text
     assert rig.live(stopped).snapshot().standby_reason == "estop"
-    assert rig.live(stopped).device.mode == "standby"
+    assert rig.live(stopped).snapshot().mode == "standby"
     # a new telemetry subscriber is turned away cleanly when who may subscribe cannot be read
     if rig.outage.reads_fail:
         with pytest.raises(InvalidStatus) as refused:

@@ -169,8 +169,26 @@ def test_without_a_priority_nothing_changes() -> None:
         keeper.release()
 
 
+def _tasks(pid: int) -> list[int]:
+    return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+
+
+def _policies(pid: int) -> dict[int, tuple[int, int]]:
+    out = {}
+    for tid in _tasks(pid):
+        try:
+            out[tid] = P.policy_of(tid)
+        except OSError:
+            continue  # ended meanwhile
+    return out
+
+
 @needs_rr
-def test_a_live_session_raises_the_server_threads_until_it_ends(client, world, app) -> None:
+def test_a_live_session_runs_its_loop_at_real_time_priority_on_the_device_host(
+        client, world, app) -> None:
+    """The loop runs in the device host's process under SCHED_RR at the session priority;
+    the host's other Python threads (they share its interpreter lock) run just above normal
+    while sessions run; the web server's own threads keep normal priority throughout."""
     from srvkit import API
 
     mgr = app.state.session_manager
@@ -181,14 +199,28 @@ def test_a_live_session_raises_the_server_threads_until_it_ends(client, world, a
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     live = mgr.get(sid)
-    assert live is not None and live.thread.native_id is not None
+    assert live is not None
+    host = live.host
+    assert not host.in_process and host.pid != os.getpid()
     deadline = time.monotonic() + 5.0
     while not live.snapshot().timing["realtime"] and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert mgr.shared_priority.raised  # the request threads, the recording writer
-    assert P.policy_of(threading.get_native_id()) == (os.SCHED_RR, P.SHARED_PRIORITY)
-    assert P.policy_of(live.thread.native_id)[1] == mgr.rt_priority  # the loop's own
+    loop_tid = live.loop_tid
+    assert loop_tid in _tasks(host.pid)  # the loop is a thread of the host process
+    assert P.policy_of(loop_tid) == (os.SCHED_RR, mgr.rt_priority)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        shared = [t for t, pol in _policies(host.pid).items()
+                  if pol == (os.SCHED_RR, P.SHARED_PRIORITY)]
+        if shared:
+            break
+        time.sleep(0.02)
+    assert shared, _policies(host.pid)  # the host's request and sender threads
+    assert all(pol[0] == os.SCHED_OTHER for pol in _policies(os.getpid()).values())
     r = client.post(f"{API}/sessions/{sid}/stop", headers=world.clin_a.headers)
     assert r.status_code == 200, r.text
-    assert mgr.shared_priority.raised == frozenset()
-    assert P.policy_of(threading.get_native_id()) == (os.SCHED_OTHER, 0)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and any(
+            pol[0] != os.SCHED_OTHER for pol in _policies(host.pid).values()):
+        time.sleep(0.02)
+    assert all(pol[0] == os.SCHED_OTHER for pol in _policies(host.pid).values())

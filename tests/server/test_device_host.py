@@ -1,0 +1,213 @@
+"""The device host: the loops in a process of their own, and what happens when it or the
+server goes away."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from srvkit import API, TestClient, World
+
+S = f"{API}/sessions"
+
+
+def wait_for(predicate: Any, timeout: float, what: str, step: float = 0.01) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        got = predicate()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s: {what}")
+        time.sleep(step)
+
+
+def start(client: TestClient, w: World, seed: int = 1) -> int:
+    r = client.post(S, headers=w.clin_a.headers, json={
+        "patient_id": w.patient_a, "tuner": True, "device": {
+            "kind": "sim", "task": "vertical", "scenario": "normal",
+            "virtual_patient_seed": seed}})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def state(client: TestClient, w: World, sid: int) -> dict[str, Any]:
+    r = client.get(f"{S}/{sid}", headers=w.clin_a.headers)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def running(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def test_the_loops_run_in_a_process_of_their_own(client, world, app) -> None:
+    sid = start(client, world)
+    live = app.state.session_manager.get(sid)
+    host = live.host
+    assert not host.in_process and host.pid != os.getpid() and running(host.pid)
+    wait_for(lambda: live.loop_tid, 5.0, "the loop reported")
+    assert str(live.loop_tid) in os.listdir(f"/proc/{host.pid}/task")
+    t0 = state(client, world, sid)["live"]["t"]
+    with client.websocket_connect(f"{S}/{sid}/telemetry?token={world.clin_a.token}") as ws:
+        frames = [json.loads(ws.receive_text()) for _ in range(20)]
+    assert all(f["session_id"] == sid for f in frames)
+    assert frames[-1]["t"] > frames[0]["t"] >= t0
+    # a command crosses to the loop and its result comes back
+    r = client.patch(f"{S}/{sid}/settings", headers=world.clin_a.headers,
+                     json={"gain_bicep": 7.5, "reason": "host test"})
+    assert r.status_code == 200, r.text
+    assert state(client, world, sid)["live"]["gain_bicep"] == 7.5
+    r = client.post(f"{S}/{sid}/resume", headers=world.clin_a.headers)
+    assert r.status_code == 409 and "not in standby" in r.text
+    time.sleep(1.2)
+    assert client.post(f"{S}/{sid}/stop", headers=world.clin_a.headers).status_code == 200
+    r = client.get(f"{S}/{sid}/recording.csv", headers=world.clin_a.headers)
+    assert r.status_code == 200
+    rows = [ln for ln in r.text.splitlines() if ln and ln[0].isdigit()]
+    assert len(rows) >= 1000  # at least the first whole second crossed to the writer
+
+
+def test_a_second_app_in_this_process_shares_the_host(client, world, app, make_app) -> None:
+    sid = start(client, world)
+    other = make_app()
+    host = app.state.session_manager.get(sid).host
+    assert other.state.session_manager.host() is host
+
+
+def test_a_killed_host_fails_its_sessions_and_the_server_goes_on(client, world, app) -> None:
+    sids = [start(client, world, seed) for seed in (1, 2)]
+    mgr = app.state.session_manager
+    host = mgr.get(sids[0]).host
+    assert mgr.get(sids[1]).host is host
+    wait_for(lambda: all(state(client, world, s)["live"]["t"] > 0.2 for s in sids), 5.0,
+             "both sessions ran")
+    os.kill(host.pid, signal.SIGKILL)
+    for sid in sids:
+        # the row is final once the live part is gone
+        got = wait_for(lambda s=sid: (st := state(client, world, s))["live"] is None and st,
+                       10.0, f"session {sid} ended")
+        assert got["status"] == "failed", got
+        assert "device host process ended unexpectedly" in got["end_reason"], got
+        assert got["live"] is None
+        r = client.post(f"{S}/{sid}/estop", headers=world.clin_a.headers)
+        assert r.status_code == 409, r.text
+        # what crossed before the kill is recorded and reads back
+        assert client.get(f"{S}/{sid}/recording.csv",
+                          headers=world.clin_a.headers).status_code == 200
+    assert client.get("/healthz").status_code == 200
+    # the next session starts a new host and runs
+    sid = start(client, world, 3)
+    new = mgr.get(sid).host
+    assert new is not host and new.pid != host.pid
+    wait_for(lambda: state(client, world, sid)["live"]["t"] > 0.1, 10.0, "the new one ran")
+
+
+PARENT = """
+import time
+from server.sessions.host import DeviceHost
+from server.sessions.schemas import SimDeviceIn
+from server.sessions.worker import HostConfig, RunConfig
+from sim_device.settings import TuningProfile
+
+class Recorder:
+    closed, stats, rows = False, None, 0
+    def append(self, rows): self.rows += len(rows)
+    def event(self, *a, **k): pass
+    def close(self): self.closed = True; return True
+
+host = DeviceHost(HostConfig())
+opened = host.open(SimDeviceIn(kind="sim", task="vertical", scenario="normal",
+                               virtual_patient_seed=1), TuningProfile())
+rec = Recorder()
+host.run(opened.token, 1, RunConfig(True, 0.1, (20.0, 20.0), (10.0, 10.0)), rec,
+         lambda kind, data: None)
+while rec.rows < 200:
+    time.sleep(0.01)
+print(host.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_host_whose_server_is_killed_ends_its_sessions_and_exits() -> None:
+    """The server process is killed with SIGKILL while its host runs a session: the host
+    sees the pipe close and exits by itself (its devices put in standby first)."""
+    parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE,
+                              text=True, cwd=Path(__file__).resolve().parents[2])
+    try:
+        assert parent.stdout is not None
+        line = parent.stdout.readline()
+        assert line.strip().isdigit(), line
+        host_pid = int(line)
+        assert running(host_pid)
+        parent.kill()
+        parent.wait(10)
+        wait_for(lambda: not running(host_pid), 10.0, "the orphaned host exited")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+class ListRecorder:
+    """A recorder that keeps what reaches it (a RecordingWriter's calls, no database)."""
+
+    def __init__(self) -> None:
+        self.rows = 0
+        self.events: list[str] = []
+        self.closed = False
+        self.stats = None
+
+    def append(self, rows: Any) -> None:
+        self.rows += len(rows)
+
+    def event(self, kind: str, t: float, data: Any, user_id: int | None = None) -> None:
+        self.events.append(kind)
+
+    def close(self) -> bool:
+        self.closed = True
+        return True
+
+
+def test_a_host_on_a_thread_ends_its_sessions_when_closed() -> None:
+    """A device factory of this process only gets a host on a thread, driven the same way;
+    closing it ends its sessions (the recording closed, the end reported) promptly."""
+    from server.devices.factory import default_device_factory
+    from server.sessions.host import DeviceHost
+    from server.sessions.schemas import SimDeviceIn
+    from server.sessions.worker import HostConfig, RunConfig
+    from sim_device.settings import TuningProfile
+
+    ended: list[dict[str, Any]] = []
+    host = DeviceHost(HostConfig(), default_device_factory)
+    assert host.in_process and host.pid == os.getpid()
+    opened = host.open(SimDeviceIn(kind="sim", task="vertical", scenario="normal",
+                                   virtual_patient_seed=2), TuningProfile())
+    rec = ListRecorder()
+    remote = host.run(opened.token, 1, RunConfig(False, 0.1, (20.0, 20.0), (10.0, 10.0)),
+                      rec, lambda kind, data: ended.append(data) if kind == "ended" else None)  # type: ignore[arg-type]
+    wait_for(lambda: rec.rows >= 100, 5.0, "rows crossed")
+    assert remote.marker("m1", "", None) > 0
+    t0 = time.monotonic()
+    host.close()
+    assert time.monotonic() - t0 < 3.0
+    assert not remote.alive and remote.wait_stopped(1.0) and rec.closed
+    assert rec.events[-1] == "stop" and "marker" in rec.events
+    assert ended and ended[0]["status"] == "stopped"
+
+
+def test_a_device_that_does_not_open_is_a_clear_error(client, world) -> None:
+    r = client.post(S, headers=world.clin_a.headers, json={
+        "patient_id": world.patient_a, "tuner": False,
+        "device": {"kind": "lsl", "serial": "NO-SUCH-DEVICE-HERE"}})
+    assert r.status_code == 422, r.text
+    assert "NO-SUCH-DEVICE-HERE" in r.text
