@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from proc_cpu import tree_cpu_seconds
 from stall_probes import late_within, machine_stalls, start_probes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -239,11 +240,6 @@ def _start_clients(tmp: Path, port: int, patient: str,
     raise SystemExit("the dashboard clients did not show the live readout within 90 s")
 
 
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 class Bench:
     def __init__(self, tmp: Path, port: int, proc: subprocess.Popen[bytes]) -> None:
         self.tmp, self.proc = tmp, proc
@@ -273,10 +269,11 @@ class Bench:
 
         b0, s0, t0, k0 = pagestats(), self.stats(), self.timing(), self.clients()
         probes = start_probes(str(self.tmp), seconds + 0.5)
-        c0, w0 = _cpu_s(self.proc.pid), time.monotonic()
+        c0, w0 = tree_cpu_seconds(self.proc.pid), time.monotonic()
         time.sleep(seconds)  # Playwright stays idle: the browsers and the server do the work
         elapsed = time.monotonic() - w0
-        b1, s1, t1, c1 = pagestats(), self.stats(), self.timing(), _cpu_s(self.proc.pid)
+        b1, s1, t1, c1 = pagestats(), self.stats(), self.timing(), tree_cpu_seconds(
+            self.proc.pid)
         k1 = self.clients()
         stalls, cpu_stalls, probes_realtime = machine_stalls(probes)
         seen = max((m for m, _ in t0["recent_late"]), default=-float("inf"))
@@ -312,7 +309,10 @@ class Bench:
                 "late_in_cpu_stalls": late_within(events, cpu_stalls),
                 "probes_realtime": probes_realtime,
                 "max_late_ms_so_far": t1["max_late_ms"], "realtime": t1["realtime"],
-                "server_cpu_pct_of_one_core": round(100.0 * (c1 - c0) / elapsed, 1),
+                "server_cpu_pct_of_one_core": round(
+                    100.0 * (c1["server"] - c0["server"]) / elapsed, 1),
+                "device_host_cpu_pct_of_one_core": round(
+                    100.0 * (c1["children"] - c0["children"]) / elapsed, 1),
                 "load_average": round(os.getloadavg()[0], 1)}
 
 
@@ -420,8 +420,9 @@ def report(res: dict[str, Any]) -> str:
     b = res["baseline"]
     lines += [f"| no browser | device-loop chunks later than 5 ms | {b['late']} of "
               f"{b['chunks']} ({b['late_pct']:.3f} %){_stalls(b)} | (this machine) |",
-              f"| no browser | server process CPU | {b['server_cpu_pct_of_one_core']:.0f} % "
-              "of one core | |"]
+              f"| no browser | server / device host process CPU | "
+              f"{b['server_cpu_pct_of_one_core']:.0f} % / "
+              f"{b['device_host_cpu_pct_of_one_core']:.0f} % of one core | |"]
     flood = (f"+ flood at {res['flood_hz']:,}/s" if res["flood_hz"] else
              "+ flood, as fast as Python can")
     dashboards = f"{res['browsers']} browsers + {res['clients']} clients"
@@ -441,8 +442,9 @@ def report(res: dict[str, Any]) -> str:
             " | the reader's 30 a second, whatever the producer |",
             f"| {name} | device-loop chunks later than 5 ms | {r['late']} of {r['chunks']} "
             f"({r['late_pct']:.3f} %){_stalls(r)} | < 0.1 %: {ok(r['late_pct'] < 0.1)} |",
-            f"| {name} | server process CPU | {r['server_cpu_pct_of_one_core']:.0f} % of one "
-            "core | |"]
+            f"| {name} | server / device host process CPU | "
+            f"{r['server_cpu_pct_of_one_core']:.0f} % / "
+            f"{r['device_host_cpu_pct_of_one_core']:.0f} % of one core | |"]
     f = res["flood"]
     lines.append(f"| {flood} | frames the flood published per s | {f['published_per_s']:,} "
                  f"(the tabs' readers skipped {f['frames_skipped_by_readers']:,}) | |")

@@ -34,6 +34,7 @@ from typing import Any
 import httpx
 import numpy as np
 import websockets
+from proc_cpu import tree_cpu_seconds
 from stall_probes import late_within, machine_stalls, start_probes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,11 +70,6 @@ def start_server(data_dir: str, port: int) -> subprocess.Popen[bytes]:
         time.sleep(0.2)
     proc.kill()
     raise SystemExit("the server did not start within 120 s")
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 async def subscriber(url: str, seconds: float, latencies: list[float],
@@ -117,7 +113,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                 before = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
                     "timing"] for s in ids}
                 probes = start_probes(data, args.seconds + 0.5)
-                cpu0, t0 = cpu_seconds(proc.pid), time.monotonic()
+                cpu0, t0 = tree_cpu_seconds(proc.pid), time.monotonic()
                 latencies: list[float] = []
                 counts: list[int] = []
                 await asyncio.gather(*(subscriber(
@@ -125,7 +121,8 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                     f"?rate={args.rate}&token={token}", args.seconds, latencies, counts)
                     for k in range(args.subscribers)))
                 elapsed = time.monotonic() - t0
-                cpu = cpu_seconds(proc.pid) - cpu0
+                cpu1 = tree_cpu_seconds(proc.pid)
+                cpu = {k: cpu1[k] - cpu0[k] for k in cpu1}
                 after = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
                     "timing"] for s in ids}
                 for s in ids:
@@ -158,7 +155,8 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         "recording_cpu_pct_of_core_per_session": {"mean": float(np.mean(rec)),
                                                   "max": float(np.max(rec))},
         "loop_busy_pct_of_core_per_session": float(np.mean(loop)),
-        "server_cpu_pct_of_one_core": 100 * cpu / elapsed,
+        "server_cpu_pct_of_one_core": 100 * cpu["server"] / elapsed,
+        "device_host_cpu_pct_of_one_core": 100 * cpu["children"] / elapsed,
     }
 
 
@@ -265,6 +263,8 @@ def main() -> None:
     print(f"| device loop busy per session | {res['loop_busy_pct_of_core_per_session']:.2f} % "
           f"of one core (wall time working) | |")
     print(f"| server process CPU | {res['server_cpu_pct_of_one_core']:.0f} % of one core | |")
+    print(f"| device host process CPU (the loops) | "
+          f"{res['device_host_cpu_pct_of_one_core']:.0f} % of one core | |")
     print(f"| load average (1 min) before / after | {res['load_before']:.2f} / "
           f"{res['load_after']:.2f} | |")
     print("\n" + json.dumps(res))
