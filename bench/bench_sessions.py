@@ -34,7 +34,7 @@ from typing import Any
 import httpx
 import numpy as np
 import websockets
-from proc_cpu import tree_cpu_seconds
+from proc_cpu import steal_seconds, tree_cpu_seconds
 from stall_probes import late_within, machine_stalls, start_probes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -114,6 +114,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                     "timing"] for s in ids}
                 probes = start_probes(data, args.seconds + 0.5)
                 cpu0, t0 = tree_cpu_seconds(proc.pid), time.monotonic()
+                steal0 = steal_seconds()
                 latencies: list[float] = []
                 counts: list[int] = []
                 await asyncio.gather(*(subscriber(
@@ -122,6 +123,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
                     for k in range(args.subscribers)))
                 elapsed = time.monotonic() - t0
                 cpu1 = tree_cpu_seconds(proc.pid)
+                steal1 = steal_seconds()
                 cpu = {k: cpu1[k] - cpu0[k] for k in cpu1}
                 after = {s: (await http.get(f"{API}/sessions/{s}", headers=h)).json()["live"][
                     "timing"] for s in ids}
@@ -157,6 +159,8 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         "loop_busy_pct_of_core_per_session": float(np.mean(loop)),
         "server_cpu_pct_of_one_core": 100 * cpu["server"] / elapsed,
         "device_host_cpu_pct_of_one_core": 100 * cpu["children"] / elapsed,
+        "steal_ms_per_s": {k: round(1000 * (steal1[k] - steal0.get(k, 0.0)) / elapsed, 2)
+                           for k in steal1},
     }
 
 
@@ -265,6 +269,8 @@ def main() -> None:
     print(f"| server process CPU | {res['server_cpu_pct_of_one_core']:.0f} % of one core | |")
     print(f"| device host process CPU (the loops) | "
           f"{res['device_host_cpu_pct_of_one_core']:.0f} % of one core | |")
+    steal = ", ".join(f"{k} {v:.1f}" for k, v in res["steal_ms_per_s"].items())
+    print(f"| CPU time stolen by the hypervisor (/proc/stat steal) | {steal} ms per s | |")
     print(f"| load average (1 min) before / after | {res['load_before']:.2f} / "
           f"{res['load_after']:.2f} | |")
     print("\n" + json.dumps(res))

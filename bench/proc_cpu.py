@@ -38,3 +38,15 @@ def tree_cpu_seconds(pid: int) -> dict[str, float]:
         except OSError:
             continue  # ended meanwhile
     return {"server": cpu_seconds(pid), "children": kids}
+
+
+def steal_seconds() -> dict[str, float]:
+    """CPU time the hypervisor gave to someone else, per CPU, since boot (/proc/stat's
+    "steal"): while a vCPU is stolen, no thread of this machine runs on it."""
+    out = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for line in Path("/proc/stat").read_text().splitlines():
+        name, *fields = line.split()
+        if name.startswith("cpu") and name != "cpu" and len(fields) >= 8:
+            out[name] = int(fields[7]) / tick
+    return out

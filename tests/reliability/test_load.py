@@ -23,6 +23,7 @@ from relkit import API, S
 sys.path.insert(0, str(relkit.ROOT / "bench"))
 import bench_server
 import bench_sessions
+import proc_cpu
 import stall_probes
 
 SESSIONS = 8
@@ -39,7 +40,8 @@ def test_8_sessions_20_subscribers_and_200_requests_a_second_for_60_s(
         serve: Any, tmp_path: Any, record_property: Any) -> None:
     """Eight 1 kHz sessions, twenty telemetry subscribers and 200 REST requests a second (GETs
     and saves) run for 60 s against one server: no request or subscriber fails, and fewer
-    than 0.1 % of the device loops' chunks are late."""
+    than 0.1 % of the device loops' chunks are late outside the machine's own stalls (the
+    share with them is reported; above 0.1 % it is an expected failure)."""
     server = serve(EXOTUNE_ADMIN_EMAIL=bench_server.ADMIN,
                    EXOTUNE_ADMIN_PASSWORD=bench_server.PASSWORD,
                    EXOTUNE_LOGIN_MAX_ATTEMPTS_PER_ADDRESS="1000")
@@ -64,6 +66,8 @@ def test_8_sessions_20_subscribers_and_200_requests_a_second_for_60_s(
     window = bench_sessions.window_lateness(sids, before, after, res["stalls"],
                                             res["cpu_stalls"])
     share = late / max(1, chunks)
+    # late chunks no probe saw a stall of the machine or of a CPU for: the server's own
+    alone = late - window["late_in_cpu_stalls"]
     codes: dict[int, int] = {}
     for phase in res["phases"].values():
         for code, n in phase.codes.items():
@@ -75,24 +79,27 @@ def test_8_sessions_20_subscribers_and_200_requests_a_second_for_60_s(
     held = (f"late chunks {late} of {chunks} ({100 * share:.3f} %), worst "
             f"{window['max_late_ms']:.1f} ms, {window['late_in_machine_stalls']} in machine "
             f"stalls ({window['machine_stalls']}, longest {window['machine_stall_max_ms']:.0f}"
-            f" ms); {errors} errors of {sum(codes.values())} requests; "
+            f" ms), {alone} ({100 * alone / max(1, chunks):.3f} %) outside every stall of the "
+            f"machine or of one CPU; {errors} errors of {sum(codes.values())} requests; "
             + "; ".join(f"{k} p50/p95/p99 {a:.1f}/{b:.1f}/{c:.1f} ms"
                         for k, (a, b, c) in lat.items())
             + f"; telemetry p50/p95/p99 {tele[0]:.1f}/{tele[1]:.1f}/{tele[2]:.1f} ms, "
               f">= {fps:.1f} frames/s per subscriber; load {load0:.1f}/"
-              f"{os.getloadavg()[0]:.1f}")
+              f"{os.getloadavg()[0]:.1f}; CPU stolen by the hypervisor "
+              + ", ".join(f"{k} {v:.1f}" for k, v in res["steal"].items()) + " ms/s")
     record_property("held", held)
     print(held)
     print(json.dumps({"codes": codes, "window": window}, default=str))
     assert errors == 0, codes
     assert len(res["counts"]) == SUBSCRIBERS and fps >= MIN_FRAMES_PER_S, res["counts"]
+    # What the server can answer for: the loops run in the device host's process, so the
+    # requests, sockets and recorders no longer hold their interpreter lock.
+    assert alone / max(1, chunks) < LATE_TARGET, held
     if share >= LATE_TARGET:
-        # Known and open (issues 5 and 7): with 200 requests a second in the same process,
-        # the request handlers and the device loops share one interpreter lock, and the
-        # loops wait for it (0.3-1.1 % late in every run on this 2-core VM, partly in the
-        # VM's own stalls). The remedy is the loops in a process of their own. Until then
-        # this reports the share (and fails on errors and starved subscribers above).
-        pytest.xfail(f"late-chunk target not met: {held}")
+        # This 2-core VM stalls a vCPU, or both, for 5-100 ms now and then (the probes see
+        # it; no thread of the guest runs meanwhile): on some runs those stalls alone make
+        # more than 0.1 % of the chunks late. Reported, not hidden: docs/benchmarks.md.
+        pytest.xfail(f"late-chunk target not met, in the machine's stalls: {held}")
 
 
 async def _run(server: relkit.Serve, token: str, sids: list[int], patients: list[int],
@@ -138,6 +145,7 @@ async def _run(server: relkit.Serve, token: str, sids: list[int], patients: list
         await asyncio.sleep(1.0)  # every loop settled
         before = await timings()
         probes = stall_probes.start_probes(str(where), SECONDS + 0.5)
+        steal0, t0 = proc_cpu.steal_seconds(), asyncio.get_running_loop().time()
         latencies: list[float] = []
         counts: list[int] = []
         phases = {name: bench_server.Phase() for name in ("GET version", "GET session",
@@ -149,7 +157,10 @@ async def _run(server: relkit.Serve, token: str, sids: list[int], patients: list
                                         f"&token={token}", SECONDS, latencies, counts)
               for k in range(SUBSCRIBERS)))
         after = await timings()
+        elapsed = asyncio.get_running_loop().time() - t0
+        steal = {k: 1000 * (v - steal0.get(k, 0.0)) / elapsed
+                 for k, v in proc_cpu.steal_seconds().items()}
     client.close()
     stalls, cpu_stalls, _realtime = stall_probes.machine_stalls(probes)
     return {"before": before, "after": after, "phases": phases, "latencies": latencies,
-            "counts": counts, "stalls": stalls, "cpu_stalls": cpu_stalls}
+            "counts": counts, "stalls": stalls, "cpu_stalls": cpu_stalls, "steal": steal}
