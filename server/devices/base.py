@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -42,6 +43,9 @@ class Device(ABC):
     kind: str
     channels: tuple[str, ...]
     rate_hz: float
+    #: Full scale (low, high) of the channels that have one: a channel that stays at or
+    #: beyond it for the watchdog's ``saturated_s`` puts the session in standby.
+    sensor_ranges: Mapping[str, tuple[float, float]] = MappingProxyType({})
 
     @abstractmethod
     def read(self, n: int) -> np.ndarray:

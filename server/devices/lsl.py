@@ -63,7 +63,7 @@ import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -267,6 +267,52 @@ def stream_channels(info: Any) -> tuple[str, ...]:
     return tuple(labels)
 
 
+def _full_scale(stream: str, label: str, lo: object, hi: object) -> tuple[float, float]:
+    try:
+        lo_f, hi_f = float(lo), float(hi)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        lo_f = hi_f = math.nan
+    if not (math.isfinite(lo_f) and math.isfinite(hi_f) and lo_f < hi_f):
+        raise ProtocolError(f"stream {stream!r} channel {label!r} declares a full scale of "
+                            f"<min>{lo}</min> <max>{hi}</max>; both must be finite numbers "
+                            "with min < max (or neither given)")
+    return lo_f, hi_f
+
+
+def write_ranges(info: Any, channels: Sequence[str],
+                 ranges: Mapping[str, tuple[float, float]]) -> None:
+    """Each channel's full scale as ``<min>``/``<max>`` in its desc/channels/channel element
+    (after its label and unit): the sensor watchdog calls a channel that stays there
+    saturated."""
+    unknown = sorted(set(ranges) - set(channels))
+    if unknown:
+        raise ValueError(f"full scales given for channels the stream has not: "
+                         f"{', '.join(unknown)}")
+    ch = info.desc().child("channels").child("channel")
+    for name in channels:
+        if ch.empty():
+            raise ProtocolError("desc/channels must list every channel before full scales")
+        if name in ranges:
+            lo, hi = _full_scale(info.name(), name, *ranges[name])
+            ch.append_child_value("min", repr(lo))
+            ch.append_child_value("max", repr(hi))
+        ch = ch.next_sibling()
+
+
+def stream_ranges(info: Any) -> dict[str, tuple[float, float]]:
+    """The full scales a full stream info declares, by channel label (channels without
+    ``<min>``/``<max>`` have none); a malformed one is a ProtocolError naming it."""
+    out: dict[str, tuple[float, float]] = {}
+    ch = info.desc().child("channels").child("channel")
+    while not ch.empty():
+        lo, hi = ch.child_value("min"), ch.child_value("max")
+        if lo or hi:
+            label = ch.child_value("label")
+            out[label] = _full_scale(info.name(), label, lo, hi)
+        ch = ch.next_sibling()
+    return out
+
+
 # --- discovery -----------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -378,6 +424,8 @@ class LslDevice(Device):
         try:
             full = self._inlet.info(self._left(deadline))
             self.channels = stream_channels(full)
+            #: full scales the sensor watchdog calls saturation, as the stream declares them
+            self.sensor_ranges = stream_ranges(full)
             missing = [c for c in REQUIRED_CHANNELS if c not in self.channels]
             if missing:
                 raise ProtocolError(f"device {serial!r} streams no {', '.join(missing)} "

@@ -15,7 +15,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,7 @@ from server.devices.lsl import (
     encode_status,
     start_lsl,
     status_stream_name,
+    write_ranges,
 )
 from server.devices.sim import SimDevice
 from sim_device.model import C_MOV, CHANNELS, MODES, MOVEMENTS
@@ -70,7 +71,8 @@ class DeviceOutlet:
     ``LslDevice`` could not tell the two apart."""
 
     def __init__(self, serial: str, channels: Sequence[str], rate_hz: float, *,
-                 units: dict[str, str] | None = None, model: str = "",
+                 units: dict[str, str] | None = None,
+                 ranges: Mapping[str, tuple[float, float]] | None = None, model: str = "",
                  properties: dict[str, str] | None = None, chunk_rows: int = 10,
                  check_unique: bool = True) -> None:
         self.serial = check_serial(serial)
@@ -93,6 +95,7 @@ class DeviceOutlet:
         info.set_channel_labels(list(self.channels))
         units = units or {}
         info.set_channel_units([units.get(c, "") for c in self.channels])
+        write_ranges(info, self.channels, ranges or {})
         acq = info.desc().append_child("acquisition")
         acq.append_child_value("manufacturer", "exotune")
         acq.append_child_value("model", model)
@@ -305,7 +308,8 @@ def publish_sim(serial: str, task: str = "vertical", scenario: str = "normal", s
     chunk = _chunk_rows(chunk_ms, device.rate_hz)
     props = {"task": device.task_name, "scenario": str(scenario), "virtual_patient": str(seed)}
     with DeviceOutlet(serial, SIM_CHANNELS, device.rate_hz, units=UNITS,
-                      model="simulated MyoPro 2", properties=props, chunk_rows=chunk) as out:
+                      ranges=device.sensor_ranges, model="simulated MyoPro 2",
+                      properties=props, chunk_rows=chunk) as out:
         if on_ready is not None:
             on_ready(out)
 

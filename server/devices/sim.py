@@ -16,6 +16,14 @@ from sim_device.settings import DeviceSettings
 from sim_device.tasks import SCENARIOS, task
 
 RATE_HZ = 1.0 / DT
+#: The channels the simulated DAQ digitises, whose full scale is its input range.
+DAQ_CHANNELS = ("pressure_b_v", "pressure_t_v")
+
+
+def sim_sensor_ranges(params: ModelParams) -> dict[str, tuple[float, float]]:
+    """The simulated device's full scales (V): the pads' DAQ input range."""
+    r = float(params.daq_range_v)
+    return dict.fromkeys(DAQ_CHANNELS, (-r, r))
 
 
 def scenario_threshold(scenario: str) -> float:
@@ -65,6 +73,8 @@ class SimDevice(Device):
         self.virtual_patient_seed = virtual_patient_seed
         self.realtime_calibration = realtime_calibration
         self.sim = SimulatedDevice(the_task, params=params, settings=settings, seed=noise_seed)
+        #: full scales the sensor watchdog calls saturation (server.sessions.watchdog)
+        self.sensor_ranges = sim_sensor_ranges(params)
 
     def read(self, n: int) -> np.ndarray:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)):

@@ -211,3 +211,50 @@ def test_a_device_that_does_not_open_is_a_clear_error(client, world) -> None:
         "device": {"kind": "lsl", "serial": "NO-SUCH-DEVICE-HERE"}})
     assert r.status_code == 422, r.text
     assert "NO-SUCH-DEVICE-HERE" in r.text
+
+
+def test_a_channel_held_at_its_declared_full_scale_puts_the_session_in_standby() -> None:
+    """The simulated device declares its DAQ's range for the pads; a pad pinned at the top
+    of it for the watchdog's 500 ms is a fault: the session goes to standby and says so."""
+    from server.devices.sim import SimDevice
+    from server.sessions.host import DeviceHost
+    from server.sessions.schemas import SimDeviceIn
+    from server.sessions.worker import HostConfig, RunConfig
+    from sim_device.settings import TuningProfile
+
+    class Pinned(SimDevice):
+        pinned = False
+
+        def read(self, n: int) -> Any:
+            rows = super().read(n)
+            if self.pinned:
+                rows[:, self.channels.index("pressure_b_v")] = \
+                    self.sensor_ranges["pressure_b_v"][1]
+            return rows
+
+    made: list[Pinned] = []
+
+    def factory(spec: Any, profile: Any) -> Pinned:
+        made.append(Pinned(realtime_calibration=False))
+        return made[-1]
+
+    changes: list[tuple[str, dict[str, Any]]] = []
+    host = DeviceHost(HostConfig(), factory)
+    try:
+        opened = host.open(SimDeviceIn(kind="sim", task="vertical", scenario="normal",
+                                       virtual_patient_seed=1), TuningProfile())
+        remote = host.run(opened.token, 1, RunConfig(False, 0.1, (20.0, 20.0), (10.0, 10.0)),
+                          ListRecorder(), lambda kind, data: changes.append((kind, data)))  # type: ignore[arg-type]
+        wait_for(lambda: remote.snapshot().t > 0.2, 5.0, "the session ran")
+        assert remote.snapshot().status == "running"
+        t0 = time.monotonic()
+        made[0].pinned = True
+        wait_for(lambda: remote.snapshot().status == "standby", 3.0, "standby")
+        took = time.monotonic() - t0
+        snap = remote.snapshot()
+        assert snap.faults == ["saturated:pressure_b_v"] and snap.standby_reason == "fault"
+        assert 0.45 <= took < 1.5, took
+        faults = [d for k, d in changes if k == "fault"]
+        assert faults and faults[0]["faults"] == ["saturated:pressure_b_v"]
+    finally:
+        host.close()

@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -41,7 +42,9 @@ from server.devices.lsl import (  # noqa: E402
     decode_command,
     discover,
     encode_command,
+    stream_ranges,
     use_local_lsl_config,
+    write_ranges,
 )
 from server.devices.publish import (  # noqa: E402
     SIM_CHANNELS,
@@ -574,3 +577,44 @@ def test_replay_ends_by_itself_without_loop(tmp_path):
     with publishing("replay", str(path), "--lsl", "--serial", serial) as pub:
         assert pub.proc.wait(START_TIMEOUT) == 0
     assert "stopped after 300 rows" in "".join(pub.output)
+
+
+# --- full scales (the sensor watchdog's saturation) -----------------------------------------
+
+
+def _info(labels: list[str]) -> Any:
+    import pylsl
+
+    info = pylsl.StreamInfo(f"exotune-device-test-{PID}-fs", "EXO", len(labels), 1000.0,
+                            pylsl.cf_double64, f"test-{PID}-fs")
+    info.set_channel_labels(labels)
+    return info
+
+
+def test_full_scales_round_trip_through_the_stream_desc() -> None:
+    info = _info(["t", "emg_raw_b", "pressure_b_v"])
+    write_ranges(info, ("t", "emg_raw_b", "pressure_b_v"),
+                 {"emg_raw_b": (-5.0, 5.0), "pressure_b_v": (-10.0, 10.0)})
+    assert stream_ranges(info) == {"emg_raw_b": (-5.0, 5.0), "pressure_b_v": (-10.0, 10.0)}
+    with pytest.raises(ValueError, match="channels the stream has not: theta_deg"):
+        write_ranges(_info(["t"]), ("t",), {"theta_deg": (0.0, 1.0)})
+
+
+@pytest.mark.parametrize(("lo", "hi"), [("1", ""), ("", "2"), ("a", "2"), ("3", "3"),
+                                        ("5", "-5"), ("nan", "1"), ("-inf", "1")])
+def test_a_malformed_full_scale_is_refused_by_channel(lo: str, hi: str) -> None:
+    info = _info(["t", "emg_raw_b"])
+    ch = info.desc().child("channels").child("channel").next_sibling()
+    if lo:
+        ch.append_child_value("min", lo)
+    if hi:
+        ch.append_child_value("max", hi)
+    with pytest.raises(ProtocolError, match=r"channel 'emg_raw_b' declares a full scale"):
+        stream_ranges(info)
+
+
+def test_the_simulated_device_declares_its_daq_range_over_lsl(device: LslDevice) -> None:
+    from sim_device.params import ModelParams
+
+    r = ModelParams().daq_range_v
+    assert device.sensor_ranges == {"pressure_b_v": (-r, r), "pressure_t_v": (-r, r)}
