@@ -84,18 +84,20 @@ def manager_of(request: Request | WebSocket) -> SessionManager:
 def _out(row: DeviceSession | _SessionRow, mgr: SessionManager) -> SessionOut:
     live = mgr.get(row.id)
     live_out = None
-    state = row.status
+    state, end_reason = row.status, row.end_reason
     if live is not None and row.status not in FINAL_STATUSES:
         snap = live.snapshot()
         latest = live.hub.latest()
         live_out = LiveOut(**{**snap.__dict__, "frame": latest.frame if latest else None})
         state = snap.status
+        if state in FINAL_STATUSES:  # ended a moment ago; the row is being written
+            end_reason = end_reason or live.end_reason
     return SessionOut(
         id=row.id, patient_id=row.patient_id, profile_version=row.profile_version,
         device_kind=row.device_kind, device=json.loads(row.device), tuner=row.tuner,
         status=state,
         channels=json.loads(row.channels), rate_hz=row.rate_hz, started_at=row.started_at,
-        ended_at=row.ended_at, end_reason=row.end_reason, live=live_out)
+        ended_at=row.ended_at, end_reason=end_reason, live=live_out)
 
 
 def _live(mgr: SessionManager, row: DeviceSession) -> Any:

@@ -93,12 +93,15 @@ def test_a_killed_host_fails_its_sessions_and_the_server_goes_on(client, world, 
     wait_for(lambda: all(state(client, world, s)["live"]["t"] > 0.2 for s in sids), 5.0,
              "both sessions ran")
     os.kill(host.pid, signal.SIGKILL)
+    def ended(sid: int) -> dict[str, Any] | None:
+        st = state(client, world, sid)
+        if st["status"] == "failed":  # at once, and while its row is being written, says why
+            assert "device host process ended unexpectedly" in st["end_reason"], st
+        return st if st["live"] is None else None  # the row is final
+
     for sid in sids:
-        # the row is final once the live part is gone
-        got = wait_for(lambda s=sid: (st := state(client, world, s))["live"] is None and st,
-                       10.0, f"session {sid} ended")
+        got = wait_for(lambda s=sid: ended(s), 10.0, f"session {sid} ended", step=0.001)
         assert got["status"] == "failed", got
-        assert "device host process ended unexpectedly" in got["end_reason"], got
         assert got["live"] is None
         r = client.post(f"{S}/{sid}/estop", headers=world.clin_a.headers)
         assert r.status_code == 409, r.text
