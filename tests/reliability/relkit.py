@@ -33,6 +33,13 @@ import server.devices
 from server.recordings.models import RecordingChunk
 from server.recordings.writer import PAYLOAD_DTYPE
 
+# isort: split
+# The server tests' helpers (srvkit) are reused, not copied; pytest puts tests/server on
+# sys.path only when it collects that directory.
+if str(Path(__file__).resolve().parents[1] / "server") not in sys.path:
+    sys.path.append(str(Path(__file__).resolve().parents[1] / "server"))
+from srvkit import children, running
+
 ROOT = Path(__file__).resolve().parents[2]
 API = "/api/v1"
 S = f"{API}/sessions"
@@ -215,27 +222,6 @@ class Child:
 
 
 # --- the app in this process, served on loopback ---------------------------------------------
-
-
-def children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` now."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            with contextlib.suppress(OSError):
-                stat = Path(f"/proc/{entry}/stat").read_text()
-                if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(entry))
-    return out
-
-
-def running(pid: int) -> bool:
-    """``pid`` exists and is not a zombie (an orphan nobody reaped has ended all the same)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 class InProcessServer:

@@ -7,13 +7,16 @@ not named conftest so it cannot shadow tests/conftest.py.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import json
+import os
 import socket
 import warnings
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
@@ -237,3 +240,27 @@ def is_missing_reference(response: Any, field: str) -> bool:
     """An id in the body that names nothing (or nothing one may see): 404, or 422 naming the
     field; both are fine, as long as it is not a 403 or a success."""
     return response.status_code == 404 or names_field(response, "body", field)
+
+
+# --- processes ------------------------------------------------------------------------------
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` now."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(OSError):
+                stat = Path(f"/proc/{entry}/stat").read_text()
+                if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(entry))
+    return out
+
+
+def running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (an orphan nobody reaped has ended all the same)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from srvkit import API, TestClient, World
+from srvkit import API, TestClient, World, running
 
 S = f"{API}/sessions"
 
@@ -41,14 +41,6 @@ def state(client: TestClient, w: World, sid: int) -> dict[str, Any]:
     r = client.get(f"{S}/{sid}", headers=w.clin_a.headers)
     assert r.status_code == 200, r.text
     return r.json()
-
-
-def running(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
 def test_the_loops_run_in_a_process_of_their_own(client, world, app) -> None:
