@@ -218,8 +218,10 @@ def test_a_broken_sensor_or_lost_device_is_a_standby_the_server_rides_out(
     wait_until(lambda: dev.mode == "standby", 3.0, f"the device in standby after {fault}",
                step=0.002)
     took = time.monotonic() - t0
-    # the API reads the state the loop is in
-    state = rig.state(sid)
+    # the API reads the state the loop is in, once the chunk's batch has crossed from the
+    # device host (a chunk or so after the device itself)
+    state = wait_until(lambda: (st := rig.state(sid))["live"]["frame"]["mode"] == "standby"
+                       and st, 1.0, "the API shows the standby", step=0.002)
     live = state["live"]
     assert state["status"] == "standby" and live["standby_reason"] == "fault", state
     assert name in live["faults"] and live["mode"] == "standby", live

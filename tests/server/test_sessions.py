@@ -275,7 +275,12 @@ def test_the_watchdog_puts_a_broken_sensor_in_standby_in_time(client, world, dev
     time.sleep(0.2)
     devices[0].fault = fault
     wait_for(lambda: devices[0].mode == "standby", 3.0)
-    r = client.get(f"{S}/{sid}", headers=world.clin_a.headers).json()
+    # the API shows it once the chunk's batch has crossed from the device host
+    got: list[Any] = []
+    wait_for(lambda: got.append(client.get(f"{S}/{sid}", headers=world.clin_a.headers)
+                                .json()) or got[-1]["live"]["frame"]["mode"] == "standby",
+             1.0, step=0.002)
+    r = got[-1]
     assert r["status"] == "standby" and r["live"]["standby_reason"] == "fault"
     assert name in r["live"]["faults"] and r["live"]["frame"]["status"] == "fault"
     wait_for(lambda: _events(engine, sid, "fault"), 2.0)
