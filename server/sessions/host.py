@@ -255,6 +255,9 @@ class DeviceHost:
         except BaseException:
             with self._lock:
                 self._sessions.pop(key, None)
+            # Should the host start it after all, it stops at once (device in standby).
+            with contextlib.suppress(OSError, ValueError), self._send_lock:
+                self._conn.send(("stop", 0, key, "the server gave up starting it"))
             raise
         return remote
 
@@ -304,37 +307,49 @@ class DeviceHost:
                 sessions[item[1]]._snapshot = item[2]
                 latest.add(item[1])
         for item in batch:
-            kind = item[0]
-            if kind == "snap":
-                continue
-            if kind == "reply":
-                _, req, ok, value, sid, snap = item
-                if snap is not None and sid in sessions and sid not in latest:
-                    sessions[sid]._snapshot = snap
-                with self._lock:
-                    fut = self._pending.pop(req, None)
-                if fut is not None and not fut.done():
-                    if ok:
-                        fut.set_result(value)
-                    else:
-                        fut.set_exception(value)
-                continue
-            remote = sessions.get(item[1])
-            if remote is None:
-                continue
-            if kind == "rows":
-                remote.recorder.append(item[2])
-            elif kind == "frame":
-                remote.hub.publish(item[2])
-            elif kind == "event":
-                remote.recorder.event(item[2], item[3], item[4], item[5])
-            elif kind == "change":
-                self._change(remote, item[2], item[3])
-            elif kind == "close":
-                self._closer.submit(self._close_recording, remote)
-            elif kind == "ended":
-                remote._ended_on_host(item[2], item[3])
-                self._closer.submit(self._finish, remote)
+            try:
+                self._handle(item, sessions, latest)
+            except Exception as exc:  # one session's bad output must not end the others
+                remote = sessions.get(item[1]) if item[0] != "reply" else None
+                log.exception("device host: %s of session %s could not be handled", item[0],
+                              remote.id if remote is not None else "?")
+                if remote is not None:
+                    remote.recording_error = f"the server could not take the session's " \
+                                             f"{item[0]}: {exc}"
+
+    def _handle(self, item: tuple[Any, ...], sessions: dict[int, RemoteSession],
+                latest: set[int]) -> None:
+        kind = item[0]
+        if kind == "snap":
+            return
+        if kind == "reply":
+            _, req, ok, value, sid, snap = item
+            if snap is not None and sid in sessions and sid not in latest:
+                sessions[sid]._snapshot = snap
+            with self._lock:
+                fut = self._pending.pop(req, None)
+            if fut is not None and not fut.done():
+                if ok:
+                    fut.set_result(value)
+                else:
+                    fut.set_exception(value)
+            return
+        remote = sessions.get(item[1])
+        if remote is None:
+            return
+        if kind == "rows":
+            remote.recorder.append(item[2])
+        elif kind == "frame":
+            remote.hub.publish(item[2])
+        elif kind == "event":
+            remote.recorder.event(item[2], item[3], item[4], item[5])
+        elif kind == "change":
+            self._change(remote, item[2], item[3])
+        elif kind == "close":
+            self._closer.submit(self._close_recording, remote)
+        elif kind == "ended":
+            remote._ended_on_host(item[2], item[3])
+            self._closer.submit(self._finish, remote)
 
     def _change(self, remote: RemoteSession, kind: str, data: dict[str, Any]) -> None:
         try:

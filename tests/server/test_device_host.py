@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from srvkit import API, TestClient, World, running
 
 S = f"{API}/sessions"
@@ -251,5 +252,57 @@ def test_a_channel_held_at_its_declared_full_scale_puts_the_session_in_standby()
         assert 0.45 <= took < 1.5, took
         faults = [d for k, d in changes if k == "fault"]
         assert faults and faults[0]["faults"] == ["saturated:pressure_b_v"]
+    finally:
+        host.close()
+
+
+def test_one_sessions_unrecordable_rows_do_not_end_the_others() -> None:
+    """A device whose rows the recorder refuses (a non-finite device time) is that session's
+    recording error; the host's other sessions go on being recorded."""
+    from server.devices.sim import SimDevice
+    from server.sessions.host import DeviceHost
+    from server.sessions.schemas import SimDeviceIn
+    from server.sessions.worker import HostConfig, RunConfig
+    from sim_device.settings import TuningProfile
+
+    class Strict(ListRecorder):
+        def append(self, rows: Any) -> None:
+            if not np.isfinite(rows[:, 0]).all():
+                raise ValueError("row 0 has a non-finite t")
+            super().append(rows)
+
+    class BadTime(SimDevice):
+        broken = False
+
+        def read(self, n: int) -> Any:
+            rows = super().read(n)
+            if self.broken:
+                rows[:, 0] = np.nan
+            return rows
+
+    made: list[BadTime] = []
+
+    def factory(spec: Any, profile: Any) -> BadTime:
+        made.append(BadTime(realtime_calibration=False))
+        return made[-1]
+
+    host = DeviceHost(HostConfig(), factory)
+    try:
+        spec = SimDeviceIn(kind="sim", task="vertical", scenario="normal",
+                           virtual_patient_seed=1)
+        recs = [Strict(), Strict()]
+        remotes = []
+        for i, rec in enumerate(recs):
+            opened = host.open(spec, TuningProfile())
+            remotes.append(host.run(opened.token, i + 1, RunConfig(False, 0.1, (20.0, 20.0),
+                                                                  (10.0, 10.0)),
+                                    rec, lambda kind, data: None))  # type: ignore[arg-type]
+        wait_for(lambda: all(r.rows >= 100 for r in recs), 5.0, "both recorded")
+        made[0].broken = True
+        wait_for(lambda: remotes[0].recording_error, 3.0, "the refused rows reported")
+        assert "non-finite t" in remotes[0].recording_error
+        n = recs[1].rows
+        wait_for(lambda: recs[1].rows >= n + 200, 3.0, "the other session still recorded")
+        assert host.alive and remotes[1].alive
     finally:
         host.close()
