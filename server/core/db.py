@@ -8,7 +8,7 @@ import re
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from typing import Any
 
@@ -271,6 +271,39 @@ def unavailable_reason(exc: BaseException) -> str:
     if isinstance(exc, sa_exc.TimeoutError):
         return "no database connection became free in time"
     return "the database is unavailable"
+
+
+#: How long a write that had to wait for the database is retried (``write_later``).
+WRITE_RETRY_S = 600.0
+
+
+def write_later(sessions: Callable[[], Session], what: str, write: Callable[[Session], Any],
+                retry_s: float = WRITE_RETRY_S) -> threading.Thread:
+    """Retry ``write(db)`` and its commit on a thread of its own, with backoff, while the
+    database is unavailable (UNAVAILABLE), for up to ``retry_s``: for what happened while it
+    was away and must still be recorded (an e-stop, a fault, a session's end). Another error,
+    or a server that stops meanwhile, loses it, logged with ``what``."""
+    def run() -> None:
+        delay, give_up = 0.1, time.monotonic() + retry_s
+        while True:
+            try:
+                with sessions() as db:
+                    write(db)
+                    db.commit()
+                return
+            except UNAVAILABLE as exc:
+                if time.monotonic() > give_up:
+                    log.error("%s not written: the database stayed away (%s)", what,
+                              unavailable_reason(exc))
+                    return
+            except Exception:
+                log.exception("%s not written", what)
+                return
+            time.sleep(delay)
+            delay = min(2 * delay, 5.0)
+    thread = threading.Thread(target=run, name="write-later", daemon=True)
+    thread.start()
+    return thread
 
 
 async def database_unavailable(request: Request, exc: Exception) -> JSONResponse:

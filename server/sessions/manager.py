@@ -21,7 +21,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.audit.service import record
-from server.core.db import utcnow
+from server.core.db import UNAVAILABLE, unavailable_reason, utcnow, write_later
 from server.core.schemas import unknown_reference
 from server.devices.factory import DeviceFactory, default_device_factory
 from server.patients.models import Patient
@@ -262,14 +262,26 @@ class SessionManager:
                                  str(error))
 
     def _audit_recording_error(self, session_id: int, patient_id: int, message: str) -> None:
+        at = utcnow()
+
+        def write(db: Session) -> None:
+            record(db, action="session.recording_error", actor_id=None, actor_email="system",
+                   patient_id=patient_id, target=f"session:{session_id}",
+                   new={"error": message[:2000]}).at = at
+        self._write(f"session {session_id}'s recording error", write)
+
+    def _write(self, what: str, write: Callable[[Session], None]) -> None:
+        """``write(db)`` and commit now; while the database is away, again once it is back
+        (``write_later``): what a loop reported must reach the rows and the audit log."""
         try:
             with self._db() as db:
-                record(db, action="session.recording_error", actor_id=None,
-                       actor_email="system", patient_id=patient_id,
-                       target=f"session:{session_id}", new={"error": message[:2000]})
+                write(db)
                 db.commit()
-        except Exception:  # the database itself is what failed
-            log.exception("session %s: recording error not audited: %s", session_id, message)
+        except UNAVAILABLE as exc:
+            log.warning("%s waits for the database: %s", what, unavailable_reason(exc))
+            write_later(self._db, what, write)
+        except Exception:
+            log.exception("%s not written", what)
 
     def _changed_callback(self, session_id: int, patient_id: int) -> Callable[
             [str, dict[str, Any]], None]:
@@ -284,42 +296,48 @@ class SessionManager:
 
     def _persist_change(self, session_id: int, patient_id: int, kind: str,
                         data: dict[str, Any]) -> None:
-        live = self.get(session_id)
-        try:
-            if kind == "ended":
-                if live is not None:
-                    self._persist_end(session_id, live)
-                return
-            with self._db() as db:
-                if live is not None:
-                    db.execute(update(DeviceSession).where(
-                        DeviceSession.id == session_id,
-                        DeviceSession.status.in_(LIVE_STATUSES)).values(
-                        status=live.snapshot().status))
-                if kind == "fault":
-                    record(db, action="session.fault", actor_id=None, actor_email="system",
-                           patient_id=patient_id, target=f"session:{session_id}",
-                           new={"faults": data.get("faults"), "detail": data.get("detail"),
-                                "t": data.get("t")},
-                           reason="the sensor watchdog put the device in standby")
-                elif kind in ("calibration", "calibration_failed"):
-                    record(db, action=f"session.{kind}", actor_id=data.get("user_id"),
-                           patient_id=patient_id, target=f"session:{session_id}",
-                           new={k: v for k, v in data.items() if k != "user_id"})
-                db.commit()
-        except Exception:
-            log.exception("session %s: could not record %s", session_id, kind)
+        if kind == "ended":
+            live = self.get(session_id)
+            if live is not None:
+                self._persist_end(session_id, live)
+            return
+        at = utcnow()
+
+        def write(db: Session) -> None:
+            # The status as it is when written, so writes that waited for the database
+            # cannot land out of order; an ended session's end writes its own.
+            live = self.get(session_id)
+            if live is not None:
+                db.execute(update(DeviceSession).where(
+                    DeviceSession.id == session_id,
+                    DeviceSession.status.in_(LIVE_STATUSES)).values(
+                    status=live.snapshot().status))
+            if kind == "fault":
+                record(db, action="session.fault", actor_id=None, actor_email="system",
+                       patient_id=patient_id, target=f"session:{session_id}",
+                       new={"faults": data.get("faults"), "detail": data.get("detail"),
+                            "t": data.get("t")},
+                       reason="the sensor watchdog put the device in standby").at = at
+            elif kind in ("calibration", "calibration_failed"):
+                record(db, action=f"session.{kind}", actor_id=data.get("user_id"),
+                       patient_id=patient_id, target=f"session:{session_id}",
+                       new={k: v for k, v in data.items() if k != "user_id"}).at = at
+        self._write(f"session {session_id}'s {kind}", write)
 
     def _persist_end(self, session_id: int, live: RemoteSession) -> None:
         live.wait_stopped(10.0)
         final = live.status if live.status in FINAL_STATUSES else "stopped"
-        with self._db() as db:
+        values = {"status": final, "ended_at": utcnow(), "end_reason": live.end_reason}
+
+        def write(db: Session) -> None:
             db.execute(update(DeviceSession).where(
                 DeviceSession.id == session_id, DeviceSession.status.in_(LIVE_STATUSES))
-                .values(status=final, ended_at=utcnow(), end_reason=live.end_reason))
-            db.commit()
-        with self._lock:
-            self._live.pop(session_id, None)
+                .values(**values))
+        try:
+            self._write(f"session {session_id}'s end", write)
+        finally:
+            with self._lock:
+                self._live.pop(session_id, None)
 
 
 def _patient_for_body(db: Session, user: User, patient_id: int) -> Patient:

@@ -7,8 +7,6 @@ HTTPException 409 with a sentence saying why."""
 from __future__ import annotations
 
 import logging
-import threading
-import time
 from collections.abc import Callable
 from datetime import datetime
 from typing import Any
@@ -18,7 +16,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from server.audit.service import record
-from server.core.db import UNAVAILABLE, make_sessionmaker, utcnow
+from server.core.db import UNAVAILABLE, make_sessionmaker, utcnow, write_later
 from server.sessions.host import RemoteSession
 from server.sessions.manager import SessionManager
 from server.sessions.models import FINAL_STATUSES, DeviceSession
@@ -54,32 +52,14 @@ def _audit(db: Session, row: DeviceSession, user: User, action: str, address: st
 
 def audit_later(engine: Engine, at: datetime, write: Callable[[Session], Any]) -> None:
     """Write an audit entry once the database answers again: ``write(db)`` records it (its
-    time is set to ``at``, when the action happened), retried with backoff on a thread of
-    its own for up to AUDIT_RETRY_S. For an action that had to happen while the database was
-    away (an e-stop); a server that stops meanwhile loses the entry (the session's own
-    event of it is in its recording)."""
-    sessions = make_sessionmaker(engine)
-
-    def run() -> None:
-        delay, give_up = 0.1, time.monotonic() + AUDIT_RETRY_S
-        while True:
-            try:
-                with sessions() as db:
-                    entry = write(db)
-                    entry.at = at
-                    db.commit()
-                return
-            except UNAVAILABLE as exc:
-                if time.monotonic() > give_up:
-                    log.error("audit entry of %s not written: the database stayed away (%s)",
-                              at.isoformat(), exc)
-                    return
-            except Exception:
-                log.exception("audit entry of %s not written", at.isoformat())
-                return
-            time.sleep(delay)
-            delay = min(2 * delay, 5.0)
-    threading.Thread(target=run, name="audit-later", daemon=True).start()
+    time is set to ``at``, when the action happened), retried with backoff for up to
+    AUDIT_RETRY_S (``server.core.db.write_later``). For an action that had to happen while
+    the database was away (an e-stop); a server that stops meanwhile loses the entry (the
+    session's own event of it is in its recording)."""
+    def stamped(db: Session) -> None:
+        write(db).at = at
+    write_later(make_sessionmaker(engine), f"audit entry of {at.isoformat()}", stamped,
+                AUDIT_RETRY_S)
 
 
 def estop_audit(row_id: int, user_id: int, address: str, before: Any,

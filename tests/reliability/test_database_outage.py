@@ -30,6 +30,7 @@ from server.core.db import PG_CONNECT_TIMEOUT_S, make_engine
 from server.recordings.models import SessionEvent
 from server.recordings.reader import read_recording
 from server.recordings.writer import GAP_EVENT
+from server.sessions.models import DeviceSession
 from sim_device import model as M
 
 SESSIONS = 3
@@ -195,6 +196,11 @@ def _audit(engine: Any, action: str, sid: int) -> Any:
                                                   AuditEntry.target == f"session:{sid}"))
 
 
+def _row_status(engine: Any, sid: int) -> str | None:
+    with Session(engine) as db:
+        return db.scalar(select(DeviceSession.status).where(DeviceSession.id == sid))
+
+
 def _assert_unavailable(r: httpx.Response) -> str:
     assert r.status_code == 503, (r.status_code, r.text[:500])
     detail = relkit.problem(r)
@@ -287,6 +293,10 @@ def test_the_database_goes_away_and_comes_back(outage_rig: OutageRig,
                        "the e-stop audited once the database was back", step=0.05)
     assert entry.actor_email == rig.world.view_a.email and "unavailable" in entry.reason
     assert t_cut - 1.0 < entry.at.timestamp() - (time.time() - time.monotonic()) < t_restore
+    # and the session's row, which the database could not take then, reads standby now
+    wait_until(lambda: _row_status(rig.direct, stopped) == "standby", 15.0,
+               "the e-stopped session's row written once the database was back", step=0.05)
+    assert {_row_status(rig.direct, s) for s in rig.sids if s != stopped} == {"running"}
     for s in rig.sids:
         assert rig.http.post(f"{S}/{s}/stop", headers=h).status_code == 200
     sub.stop()
