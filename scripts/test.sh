@@ -41,18 +41,21 @@ wait_bg() {
 }
 if [ "$#" -eq 0 ] || [ "$*" = "-q" ]; then
     logs="$(mktemp -d)"
-    # Three processes, overlapped where they do not disturb each other's timing, so the whole
-    # suite stays well under 15 minutes on 2 cores:
-    # - the deployment tests (a clean venv's install: mostly waiting on pip) run beside the
-    #   start of the main suite, whose real-time and load tests (tests/reliability) come
-    #   last, after they have finished;
+    # Processes overlapped where they do not disturb each other's timing, so the whole suite
+    # stays well under 15 minutes on 2 cores:
+    # - the deployment tests (a clean venv's install: mostly waiting on pip) and the security
+    #   and core tests (a minute of CPU) run beside the start of the server suite, whose
+    #   real-time and load tests (tests/reliability) come last, after they have finished;
     # - the browser tests run in a process of their own (after the server suite's hundreds of
     #   apps, sessions and real-time loops in one process, their Playwright waits timed out,
     #   while alone they pass), beside the schemathesis run, which waits on nothing.
     run_pytest "$@" tests/deploy >"$logs/deploy.log" 2>&1 &
     deploy=$!
+    run_pytest "$@" tests/security tests/test_*.py >"$logs/core.log" 2>&1 &
+    core=$!
     main_code=0
-    run_pytest "$@" tests/security tests/server tests/test_*.py || main_code=$?
+    run_pytest "$@" tests/server || main_code=$?
+    wait_bg "$core" "$logs/core.log" "tests/security and the core tests" || main_code=$?
     wait_bg "$deploy" "$logs/deploy.log" "tests/deploy" || main_code=$?
     run_pytest "$@" tests/reliability || main_code=$?
     run_pytest "$@" tests/server_schemathesis >"$logs/schemathesis.log" 2>&1 &
