@@ -84,7 +84,12 @@ def manager_of(request: Request | WebSocket) -> SessionManager:
 def _out(row: DeviceSession | _SessionRow, mgr: SessionManager) -> SessionOut:
     live = mgr.get(row.id)
     live_out = None
-    state, end_reason = row.status, row.end_reason
+    state, end_reason, ended_at = row.status, row.end_reason, row.ended_at
+    if live is None and row.status not in FINAL_STATUSES:
+        # read a moment before its end was written, or while that waits for the database
+        end = mgr.ended(row.id)
+        if end is not None:
+            state, end_reason, ended_at = end
     if live is not None and row.status not in FINAL_STATUSES:
         snap = live.snapshot()
         latest = live.hub.latest()
@@ -97,7 +102,7 @@ def _out(row: DeviceSession | _SessionRow, mgr: SessionManager) -> SessionOut:
         device_kind=row.device_kind, device=json.loads(row.device), tuner=row.tuner,
         status=state,
         channels=json.loads(row.channels), rate_hz=row.rate_hz, started_at=row.started_at,
-        ended_at=row.ended_at, end_reason=end_reason, live=live_out)
+        ended_at=ended_at, end_reason=end_reason, live=live_out)
 
 
 def _live(mgr: SessionManager, row: DeviceSession) -> Any:

@@ -12,8 +12,10 @@ import json
 import logging
 import sys
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
 from typing import Any
 
 from fastapi import HTTPException, status
@@ -39,6 +41,8 @@ from sim_device.settings import TuningProfile
 
 log = logging.getLogger(__name__)
 
+#: Ended sessions whose end the manager remembers (``SessionManager.ended``).
+RECENT_ENDS = 1024
 #: Telemetry and commands cross from the device host on a reader thread that waits for the
 #: interpreter lock; by default a busy request handler keeps it up to 5 ms.
 SWITCH_INTERVAL_S = 0.001
@@ -65,6 +69,9 @@ class SessionManager:
         self.device_factory = device_factory
         self.watchdog = watchdog
         self._live: dict[int, RemoteSession] = {}
+        #: How the sessions that ended lately ended (status, reason, when), for a reader that
+        #: read a row a moment before its end was written (or while it waits for the database)
+        self._ends: OrderedDict[int, tuple[str, str, datetime]] = OrderedDict()
         self._hosts: dict[int, tuple[DeviceFactory, DeviceHost]] = {}
         self._lock = threading.Lock()
         self._host_lock = threading.Lock()
@@ -139,6 +146,11 @@ class SessionManager:
     def get(self, session_id: int) -> RemoteSession | None:
         with self._lock:
             return self._live.get(session_id)
+
+    def ended(self, session_id: int) -> tuple[str, str, datetime] | None:
+        """(status, end reason, ended at) of a session this manager ended lately."""
+        with self._lock:
+            return self._ends.get(session_id)
 
     def all(self) -> list[RemoteSession]:
         with self._lock:
@@ -333,6 +345,10 @@ class SessionManager:
             db.execute(update(DeviceSession).where(
                 DeviceSession.id == session_id, DeviceSession.status.in_(LIVE_STATUSES))
                 .values(**values))
+        with self._lock:
+            self._ends[session_id] = (final, live.end_reason, values["ended_at"])
+            while len(self._ends) > RECENT_ENDS:
+                self._ends.popitem(last=False)
         try:
             self._write(f"session {session_id}'s end", write)
         finally:

@@ -29,9 +29,9 @@ def wait_for(predicate: Any, timeout: float, what: str, step: float = 0.01) -> A
         time.sleep(step)
 
 
-def start(client: TestClient, w: World, seed: int = 1) -> int:
+def start(client: TestClient, w: World, seed: int = 1, tuner: bool = True) -> int:
     r = client.post(S, headers=w.clin_a.headers, json={
-        "patient_id": w.patient_a, "tuner": True, "device": {
+        "patient_id": w.patient_a, "tuner": tuner, "device": {
             "kind": "sim", "task": "vertical", "scenario": "normal",
             "virtual_patient_seed": seed}})
     assert r.status_code == 201, r.text
@@ -45,7 +45,7 @@ def state(client: TestClient, w: World, sid: int) -> dict[str, Any]:
 
 
 def test_the_loops_run_in_a_process_of_their_own(client, world, app) -> None:
-    sid = start(client, world)
+    sid = start(client, world, tuner=False)  # the gains stay as set
     live = app.state.session_manager.get(sid)
     host = live.host
     assert not host.in_process and host.pid != os.getpid() and running(host.pid)
@@ -306,3 +306,21 @@ def test_one_sessions_unrecordable_rows_do_not_end_the_others() -> None:
         assert host.alive and remotes[1].alive
     finally:
         host.close()
+
+
+def test_a_row_read_before_its_end_was_written_reads_ended(client, world, app) -> None:
+    """A reader that gets a session's row from just before its end was written (or while
+    that write waits for the database) is told how it ended, not that it runs."""
+    from sqlalchemy import update
+
+    from server.sessions.models import DeviceSession
+
+    sid = start(client, world)
+    assert client.post(f"{S}/{sid}/stop", headers=world.clin_a.headers).status_code == 200
+    with app.state.sessions() as db:  # the row as it was a moment before
+        db.execute(update(DeviceSession).where(DeviceSession.id == sid)
+                   .values(status="running", end_reason="", ended_at=None))
+        db.commit()
+    got = state(client, world, sid)
+    assert got["status"] == "stopped" and got["live"] is None, got
+    assert got["end_reason"].startswith("stopped by") and got["ended_at"] is not None

@@ -202,7 +202,8 @@ def login(page: Any, url: str, email: str, password: str = PASSWORD) -> None:
     page.fill("#email", email)
     page.fill("#password", password)
     page.click("button[type=submit]")
-    page.wait_for_url("**/ui/")
+    # The first page of a fresh server and browser can take a while on a loaded machine.
+    page.wait_for_url("**/ui/", timeout=60_000)
     page.get_by_text("exotune ·").wait_for()
 
 
