@@ -99,16 +99,12 @@ COUNT_UPDATES = """() => {
 
 def serve(stats_path: Path, flood_flag: Path, deflate: bool) -> int:
     """`exotune serve` with the dashboard, plus the benchmark's stats and flood thread;
-    ``deflate=False`` serves websockets without permessage-deflate (an experiment: uvicorn
-    compresses every proxied frame by default)."""
+    ``deflate=True`` serves websockets with permessage-deflate (``EXOTUNE_WS_DEFLATE``; an
+    experiment: off by default)."""
     from server import commands
     from server.cli import build_parser
 
-    if not deflate:
-        import uvicorn
-
-        run = uvicorn.run
-        uvicorn.run = lambda *a, **k: run(*a, **{**k, "ws_per_message_deflate": False})
+    os.environ["EXOTUNE_WS_DEFLATE"] = "true" if deflate else "false"
 
     def extend(app: Any, settings: Any) -> None:
         from clinic_ui import mount
@@ -321,7 +317,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     with tempfile.TemporaryDirectory() as tmp_name, sync_playwright() as p:
         tmp, port = Path(tmp_name), _free_port()
-        proc = _start_server(tmp, port, not args.no_deflate)
+        proc = _start_server(tmp, port, args.deflate)
         browsers: list[Any] = []
         clients: subprocess.Popen[bytes] | None = None
         try:
@@ -387,7 +383,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 proc.kill()
     return {"browsers": args.browsers, "clients": args.clients, "flood_hz": args.flood_hz,
             "viewport": f"{args.width}x{args.height}",
-            "browser_nice": args.browser_nice, "websocket_deflate": not args.no_deflate,
+            "browser_nice": args.browser_nice, "websocket_deflate": args.deflate,
             "baseline": baseline, "steady": steady, "flood": flooded}
 
 
@@ -475,9 +471,9 @@ def main() -> int:
                          "Python can, which takes the interpreter lock from everything else")
     ap.add_argument("--browser-nice", type=int, default=19,
                     help="run the browsers at this niceness (0: as the server)")
-    ap.add_argument("--no-deflate", action="store_true",
-                    help="serve websockets without permessage-deflate (uvicorn's default "
-                         "is on)")
+    ap.add_argument("--deflate", action="store_true",
+                    help="serve websockets with permessage-deflate (EXOTUNE_WS_DEFLATE; "
+                         "off by default)")
     args = ap.parse_args()
     if not (0 <= args.browsers <= 10 and 0 <= args.clients <= 20
             and args.browsers + args.clients >= 1 and 2 <= args.seconds <= 300

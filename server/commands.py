@@ -124,7 +124,8 @@ def _serve(args: argparse.Namespace, settings: Any) -> int:
     if boot.demo_patient_id:
         print(f"created demo patient {boot.demo_patient_id} with the paper's profile")
     sys.stdout.flush()
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
+                ws_per_message_deflate=settings.ws_deflate)
     return 0
 
 

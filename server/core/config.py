@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     session_rt_priority: int = Field(default=10, ge=0, le=99)
     #: run the device loops in a process of their own (false: on threads of the server)
     device_process: bool = True
+    #: compress websocket messages (permessage-deflate): off, as it was the largest cost of
+    #: the telemetry sockets, their frames are ~1 KB, and viser compresses the dashboard's own
+    ws_deflate: bool = False
     #: experiment jobs waiting or running at once
     max_experiments: int = Field(default=8, ge=1, le=1000)
 

@@ -345,6 +345,8 @@ class WsOutcome:
     messages: list[bytes] = field(default_factory=list)
     code: int | None = None
     reason: str = ""
+    #: the extensions the server accepted (the client offers permessage-deflate)
+    extensions: str | None = None
 
     @property
     def data(self) -> bytes:
@@ -403,6 +405,7 @@ def ws_session(url: str, *, headers: dict[str, str] | None = None,
         out.reason = f"{type(exc).__name__}: {exc}"
         return out
     out.opened = True
+    out.extensions = ws.response.headers.get("Sec-WebSocket-Extensions") if ws.response else None
     deadline = time.monotonic() + timeout
     stop_at: float | None = None
     try:

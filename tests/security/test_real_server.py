@@ -175,6 +175,9 @@ def _use_it(c: httpx.Client, run: Run) -> None:
     frames = seckit.ws_session(f"ws://127.0.0.1:{run.port}{API}/sessions/{sid}/telemetry"
                                f"?token={token}", until=lambda d: b'"t"' in d, timeout=15)
     assert frames.opened and b'"t"' in frames.data
+    # Uncompressed (EXOTUNE_WS_DEFLATE is off by default): deflating every frame was the
+    # telemetry sockets' largest cost.
+    assert frames.extensions is None, frames.extensions
     assert c.get(f"{API}/auth/me", params={"token": token}).status_code == 401
     _wait("a second recorded", lambda: c.get(f"{API}/sessions/{sid}/recording.csv",
                                              headers=h).status_code == 200)
