@@ -502,14 +502,18 @@ async def telemetry(ws: WebSocket, session_id: int) -> None:
     watcher = asyncio.create_task(watch_close())
     try:
         while not closed.is_set():
+            now = time.monotonic()
+            if now < next_due:
+                # Paced: the frames published meanwhile wait in the ring, and the newest is
+                # sent when due, rather than each waking this task only to be skipped.
+                await asyncio.sleep(min(next_due - now, 0.5))
+                continue
             items = await sub.next(timeout=0.5)
             if not items:
                 if live.hub.closed:
                     break
                 continue
             now = time.monotonic()
-            if now < next_due:
-                continue
             # Send the newest frame; a reader that cannot keep up skips the older ones. On a
             # steady schedule, unless more than a period behind (the start, a slow reader).
             next_due = now + period if now - next_due > period else next_due + period

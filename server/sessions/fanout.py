@@ -1,9 +1,10 @@
 """Telemetry fan-out: the device loop publishes, any number of subscribers read, nobody waits.
 
-The device thread appends to a bounded ring and wakes the subscribers' event loops with
-``call_soon_threadsafe`` (a non-blocking write to the loop's self-pipe). A subscriber that
-reads too slowly finds its oldest frames gone (``lost`` counts them); the loop never blocks on
-it, never holds more than ``capacity`` frames, and never serialises a frame twice."""
+The device thread appends to a bounded ring and wakes the subscribers that are waiting with
+``call_soon_threadsafe`` (a non-blocking write to the loop's self-pipe), once per wait: one
+that is busy, or pacing itself, is not woken for every frame. A subscriber that reads too
+slowly finds its oldest frames gone (``lost`` counts them); the loop never blocks on it, never
+holds more than ``capacity`` frames, and never serialises a frame twice."""
 
 from __future__ import annotations
 
@@ -36,6 +37,8 @@ class Published:
 class _Waiter:
     loop: asyncio.AbstractEventLoop
     event: asyncio.Event
+    #: Set by the subscriber just before it waits, cleared by the first publish that wakes it.
+    waiting: bool = False
 
 
 @dataclass
@@ -61,17 +64,24 @@ class Subscription:
         items = self.take()
         if items or self.hub.closed:
             return items
-        if self._waiter is None:
-            self._waiter = _Waiter(asyncio.get_running_loop(), asyncio.Event())
-            self.hub._add_waiter(self._waiter)
-        self._waiter.event.clear()
-        items = self.take()  # published between the take and the clear
+        w = self._waiter
+        if w is None:
+            w = self._waiter = _Waiter(asyncio.get_running_loop(), asyncio.Event())
+            self.hub._add_waiter(w)
+        w.event.clear()
+        w.waiting = True
+        # A frame published before ``waiting`` was set woke nobody: it is in the ring by now.
+        items = self.take()
         if items:
+            w.waiting = False
             return items
         try:
-            await asyncio.wait_for(self._waiter.event.wait(), timeout)
+            async with asyncio.timeout(timeout):
+                await w.event.wait()
         except TimeoutError:
             return []
+        finally:
+            w.waiting = False
         return self.take()
 
     def close(self) -> None:
@@ -101,6 +111,9 @@ class TelemetryHub:
             waiters = list(self._waiters)
             listeners = list(self._listeners)
         for w in waiters:
+            if not w.waiting:
+                continue
+            w.waiting = False  # the rest of this wait's frames need no wake-up of their own
             try:
                 w.loop.call_soon_threadsafe(w.event.set)
             except RuntimeError:  # that subscriber's loop has closed
@@ -150,9 +163,9 @@ class TelemetryHub:
         with self._lock:
             if not self._ring or self._ring[-1].seq <= seq:
                 return []
-            first = self._ring[0].seq
-            start = max(0, seq + 1 - first)
-            return list(self._ring)[start:] if start else list(self._ring)
+            # newest first from the right end: a subscriber that keeps up takes one or two
+            n = min(self._ring[-1].seq - seq, len(self._ring))
+            return [self._ring[i] for i in range(-n, 0)]
 
     def _add_waiter(self, w: _Waiter) -> None:
         with self._lock:
