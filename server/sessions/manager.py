@@ -35,7 +35,7 @@ from server.sessions.models import FINAL_STATUSES, LIVE_STATUSES, DeviceSession
 from server.sessions.runtime import SessionError
 from server.sessions.schemas import LslDeviceIn, SessionStart, SimDeviceIn
 from server.sessions.watchdog import WatchdogLimits
-from server.sessions.worker import HostConfig, Opened, RunConfig
+from server.sessions.worker import SWITCH_INTERVAL_S, HostConfig, Opened, RunConfig
 from server.users.models import User
 from sim_device.settings import TuningProfile
 
@@ -43,9 +43,6 @@ log = logging.getLogger(__name__)
 
 #: Ended sessions whose end the manager remembers (``SessionManager.ended``).
 RECENT_ENDS = 1024
-#: Telemetry and commands cross from the device host on a reader thread that waits for the
-#: interpreter lock; by default a busy request handler keeps it up to 5 ms.
-SWITCH_INTERVAL_S = 0.001
 
 class SessionManager:
     """Every live session of this process, by id.
@@ -63,8 +60,6 @@ class SessionManager:
         self.max_sessions = max_sessions
         self.rt_priority = rt_priority
         self.loop_process = loop_process
-        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._db = sessions
         self.device_factory = device_factory
         self.watchdog = watchdog
@@ -89,6 +84,12 @@ class SessionManager:
             got = self._hosts.get(id(factory))
             if got is not None and got[0] is factory and got[1].alive:
                 return got[1]
+            # The loops of a host on a thread share this interpreter's lock, which by default a
+            # busy request handler keeps up to 5 ms, a chunk's whole lateness budget. (Not for
+            # the process host: there, switching every 1 ms between the request handlers and
+            # the reader thread only costs the server throughput under load.)
+            if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+                sys.setswitchinterval(SWITCH_INTERVAL_S)
             host = DeviceHost(config, factory)
             self._hosts[id(factory)] = (factory, host)
             return host

@@ -7,9 +7,9 @@ that only exists in that process (tests inject faults that way); the protocol is
 
 Over one connection the host takes requests (tuples: open, discard, run, op, stop, sync, exit) and
 sends batches of what the loops produce: rows and events for the recording, frames for the
-telemetry hub, changes for the audit log, replies, and each active session's latest
-snapshot. The recording is written by the server, so a crash of either side loses what it
-always could: the last second. The loops never wait for the connection: a sender thread
+telemetry hub, changes for the audit log, replies, and the sessions' latest snapshots. The
+recording is written by the server, so a crash of either side loses what it always could:
+the last second. The loops never wait for the connection: a sender thread
 does, and the host ends its sessions (devices to standby) when the server goes away."""
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -48,6 +49,17 @@ SWITCH_INTERVAL_S = 0.001
 PARENT_CHECK_S = 0.5
 #: How long the host waits for its loops to end (devices in standby) when told to exit.
 EXIT_WAIT_S = 5.0
+#: The sender gathers what the loops produce for this long before it sends a batch. Sent item
+#: by item, eight 1 kHz sessions (rows and a frame every 10 ms chunk) made ~1,600 messages a
+#: second, and pickling, sending, reading and unpickling them took a third of a core on each
+#: side; gathered, a batch carries every session's chunk for at most this much more latency.
+SEND_INTERVAL_S = 0.005
+#: A session's rows are sent once they cover this many chunks (or with anything else of that
+#: session but a frame, or any reply), and its snapshot at least this often (and with
+#: anything but rows and frames): each is a message the server's reader unpickles and handles
+#: under its interpreter lock, where the requests and sockets wait.
+ROWS_EVERY_CHUNKS = 5
+SNAPSHOT_INTERVAL_S = 0.05
 #: Channels the gain tuner reads; a device without them cannot be tuned.
 TUNER_CHANNELS = frozenset({"i_h", "effort_b", "effort_t"})
 
@@ -90,7 +102,9 @@ def sensor_ranges(device: Device) -> dict[str, tuple[float, float]]:
 
 class _Outbox:
     """Everything for the server, sent in batches by one thread so no loop waits on the
-    connection; each batch ends with the latest snapshot of every session in it."""
+    connection. A session's rows go in pieces of ``ROWS_EVERY_CHUNKS`` chunks, and before
+    anything else of it but its frames; its snapshot goes at the end of a batch, with
+    anything but rows and frames, and with frames at least every ``SNAPSHOT_INTERVAL_S``."""
 
     def __init__(self, conn: Connection, lives: dict[int, LiveSession]) -> None:
         self._conn = conn
@@ -109,11 +123,20 @@ class _Outbox:
         self.thread.join(EXIT_WAIT_S)
 
     def _send(self) -> None:
+        last = 0.0
+        #: rows not sent yet, by session, oldest first
+        rows: dict[int, list[np.ndarray]] = {}
+        #: when each session's snapshot was last sent
+        snapped: dict[int, float] = {}
         while True:
             item = self._q.get()
             if item is None:
+                self._conn_send(self._rows_due(rows, set(rows)))
                 return
-            batch = [item]
+            wait = last + SEND_INTERVAL_S - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            got = [item]
             done = False
             while True:
                 try:
@@ -123,18 +146,57 @@ class _Outbox:
                 if more is None:
                     done = True
                     break
-                batch.append(more)
-            for sid in {it[1] for it in batch if it[0] != "reply"}:
+                got.append(more)
+            now = time.monotonic()
+            batch: list[tuple[Any, ...]] = []
+            snap: set[int] = set()
+            for it in got:
+                kind = it[0]
+                if kind == "rows":
+                    pending = rows.setdefault(it[1], [])
+                    pending.append(it[2])
+                    if len(pending) >= ROWS_EVERY_CHUNKS:
+                        batch.extend(self._rows_due(rows, {it[1]}))
+                    continue
+                if kind == "frame":
+                    if now - snapped.get(it[1], 0.0) >= SNAPSHOT_INTERVAL_S:
+                        snap.add(it[1])
+                elif kind == "reply":  # a sync is answered after everything queued before it
+                    batch.extend(self._rows_due(rows, set(rows)))
+                else:  # an event, a change, the end of the recording: after its rows
+                    batch.extend(self._rows_due(rows, {it[1]}))
+                    snap.add(it[1])
+                batch.append(it)
+            if done:
+                batch.extend(self._rows_due(rows, set(rows)))
+            for sid in snap:
                 live = self._lives.get(sid)
                 if live is not None:
                     batch.append(("snap", sid, live.snapshot()))
-            if not self.broken.is_set():
-                try:
-                    self._conn.send(batch)
-                except (OSError, ValueError):  # the server is gone: the host ends
-                    self.broken.set()
+                    snapped[sid] = now
+            for sid in [sid for sid in snapped if sid not in self._lives]:
+                del snapped[sid]
+            self._conn_send(batch)
+            last = time.monotonic()
             if done:
                 return
+
+    @staticmethod
+    def _rows_due(rows: dict[int, list[np.ndarray]], sids: set[int]) -> list[tuple[Any, ...]]:
+        out = []
+        for sid in sids:
+            pending = rows.pop(sid, None)
+            if pending:
+                out.append(("rows", sid, pending[0] if len(pending) == 1
+                            else np.concatenate(pending)))
+        return out
+
+    def _conn_send(self, batch: list[tuple[Any, ...]]) -> None:
+        if batch and not self.broken.is_set():
+            try:
+                self._conn.send(batch)
+            except (OSError, ValueError):  # the server is gone: the host ends
+                self.broken.set()
 
 
 class _PipeRecorder:

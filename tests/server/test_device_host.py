@@ -83,8 +83,9 @@ def test_a_killed_host_fails_its_sessions_and_the_server_goes_on(client, world, 
     mgr = app.state.session_manager
     host = mgr.get(sids[0]).host
     assert mgr.get(sids[1]).host is host
-    wait_for(lambda: all(state(client, world, s)["live"]["t"] > 0.2 for s in sids), 5.0,
-             "both sessions ran")
+    # rows cross in pieces of a few chunks: some of both sessions' have
+    wait_for(lambda: all(mgr.get(s).recorder.stats.samples_appended >= 100 for s in sids),
+             5.0, "both sessions' rows crossed to the writer")
     os.kill(host.pid, signal.SIGKILL)
     def ended(sid: int) -> dict[str, Any] | None:
         st = state(client, world, sid)
