@@ -504,9 +504,11 @@ async def telemetry(ws: WebSocket, session_id: int) -> None:
         while not closed.is_set():
             now = time.monotonic()
             if now < next_due:
-                # Paced: the frames published meanwhile wait in the ring, and the newest is
-                # sent when due, rather than each waking this task only to be skipped.
+                # Paced: asleep until due rather than woken by every frame only to skip it.
+                # What came meanwhile is older than the next frame will be: that is sent.
                 await asyncio.sleep(min(next_due - now, 0.5))
+                if time.monotonic() >= next_due:
+                    sub.take()
                 continue
             items = await sub.next(timeout=0.5)
             if not items:
