@@ -222,9 +222,10 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--seconds", type=float, default=30.0)
     args = ap.parse_args()
-    if not (1 <= args.sessions <= 64 and 0 <= args.subscribers <= 200
+    # at least one subscriber: the telemetry latency is one of the measurements
+    if not (1 <= args.sessions <= 64 and 1 <= args.subscribers <= 200
             and 1 <= args.seconds <= 600):
-        raise SystemExit("--sessions 1..64, --subscribers 0..200, --seconds 1..600")
+        raise SystemExit("--sessions 1..64, --subscribers 1..200, --seconds 1..600")
     load0 = os.getloadavg()[0]
     res = asyncio.run(run(args))
     res["load_before"], res["load_after"] = load0, os.getloadavg()[0]
