@@ -75,6 +75,9 @@ UNPROTECTED = {"/healthz", "/readyz", "/api/v1/auth/login"}
 # patient_id and profile_version must name rows that exist, an LSL serial a device that
 # answers.
 ALSO_422 = ["2xx", "3xx", "401", "403", "404", "409", "422", "429", "5xx"]
+#: schemathesis's answers that refuse schema-violating data, and the body limit's 413
+NEGATIVE_REFUSED = ["400", "401", "403", "404", "405", "406", "409", "413", "415", "422", "428",
+                    "429", "5xx"]
 SEMANTIC_422 = [
     ("POST", r"^/api/v1/patients/\{patient_id\}/profiles(/import)?$"),
     ("POST", r"^/api/v1/patients$"),
@@ -98,6 +101,10 @@ def _config() -> schemathesis.Config:
         "negative_data_rejection", "positive_data_acceptance", "use_after_free",
         "ensure_resource_availability", "missing_required_header", "ignored_auth",
         "object_level_authorization", "unsupported_method", "allow_header_conformance")}
+    # Schema-violating data may also be refused with 413: a string past its maxLength (an
+    # imported controller file's 1,000,000 characters) can make the body larger than the 2 MiB
+    # every request is held to, which is refused before any validation.
+    every_check["negative_data_rejection"]["expected-statuses"] = NEGATIVE_REFUSED
     return schemathesis.Config.from_dict({
         "seed": SEED or 20_240_611,
         "generation": {"max-examples": MAX_EXAMPLES, "deterministic": not SEED,
